@@ -1,0 +1,1 @@
+"""The asset: ball-pivoting mesh, UVs, texture baking and export."""

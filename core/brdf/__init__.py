@@ -1,0 +1,1 @@
+"""IR reflectometry: Ward model, HBSAB fusion, fitting, BRDF cut and clustering."""

@@ -1,0 +1,1 @@
+"""Sensor calibration: depth conversion, intrinsics, IR noise and response."""

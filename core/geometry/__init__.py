@@ -1,0 +1,1 @@
+"""Geometry: marker board, KinectFusion tracking and fusion, point sampling, sphere fit."""

@@ -1,0 +1,86 @@
+"""Pixel decoders for the Kinect v1 streams, vectorised with numpy.
+
+Depth (11-bit) and IR (10-bit) arrive as MSB-first bit streams: pixel 0 is the top
+``nbits`` bits starting at byte 0 (protocol doc section 3.6). Bayer frames are GRBG:
+row 0 is G R G R ..., row 1 is B G B G ...
+"""
+from __future__ import annotations
+
+import numpy as np
+
+DEPTH_NO_VALUE = 2047
+
+
+def unpack_bits(buf: bytes | np.ndarray, nbits: int, shape: tuple[int, int]) -> np.ndarray:
+    """Unpack an MSB-first packed stream of ``nbits``-bit pixels.
+
+    buf: raw bytes, exactly ``prod(shape) * nbits / 8`` long. Returns uint16 ``shape``.
+    """
+    n_pix = shape[0] * shape[1]
+    if n_pix % 8:
+        raise ValueError(f"unpack_bits: {n_pix} pixels is not a multiple of 8")
+    raw = np.frombuffer(buf, dtype=np.uint8) if not isinstance(buf, np.ndarray) else buf.reshape(-1)
+    need = n_pix * nbits // 8
+    if raw.size != need:
+        raise ValueError(f"unpack_bits: {nbits}-bit {shape[1]}x{shape[0]} frame needs {need} bytes, got {raw.size}")
+    # One group of nbits bytes holds 8 pixels. Two zero bytes of padding let every pixel
+    # read a 24-bit window without bounds checks.
+    groups = np.zeros((n_pix // 8, nbits + 2), dtype=np.uint32)
+    groups[:, :nbits] = raw.reshape(-1, nbits)
+    out = np.empty((n_pix // 8, 8), dtype=np.uint16)
+    mask = (1 << nbits) - 1
+    for k in range(8):
+        bit = k * nbits
+        j, r = divmod(bit, 8)
+        window = (groups[:, j] << 16) | (groups[:, j + 1] << 8) | groups[:, j + 2]
+        out[:, k] = (window >> (24 - r - nbits)) & mask
+    return out.reshape(shape)
+
+
+def pack_bits(values: np.ndarray, nbits: int) -> bytes:
+    """Inverse of :func:`unpack_bits`. values: (H, W) integers below 2**nbits."""
+    v = np.asarray(values).reshape(-1).astype(np.uint32)
+    if v.size % 8:
+        raise ValueError(f"pack_bits: {v.size} pixels is not a multiple of 8")
+    if v.size and int(v.max()) >= (1 << nbits):
+        raise ValueError(f"pack_bits: value {int(v.max())} does not fit in {nbits} bits")
+    shifts = np.arange(nbits - 1, -1, -1, dtype=np.uint32)
+    bits = ((v[:, None] >> shifts[None, :]) & 1).astype(np.uint8)
+    return np.packbits(bits.reshape(-1)).tobytes()
+
+
+def unpack_depth11(buf: bytes, width: int = 640, height: int = 480) -> np.ndarray:
+    """Raw 11-bit disparity, (H, W) uint16; 2047 means no reading."""
+    return unpack_bits(buf, 11, (height, width))
+
+
+def unpack_ir10(buf: bytes, width: int = 640, height: int = 488) -> np.ndarray:
+    """10-bit IR intensity, (H, W) uint16 in 0..1023."""
+    return unpack_bits(buf, 10, (height, width))
+
+
+def bayer_from_bytes(buf: bytes, width: int = 640, height: int = 480) -> np.ndarray:
+    """The 8-bit GRBG mosaic as (H, W) uint8."""
+    raw = np.frombuffer(buf, dtype=np.uint8)
+    if raw.size != width * height:
+        raise ValueError(f"bayer frame {width}x{height} needs {width * height} bytes, got {raw.size}")
+    return raw.reshape(height, width)
+
+
+def demosaic_grbg(mosaic: np.ndarray) -> np.ndarray:
+    """Bilinear demosaic of a GRBG mosaic. (H, W) uint8 -> (H, W, 3) uint8, RGB order."""
+    import cv2
+
+    # OpenCV names Bayer patterns by the second row's first two pixels, so GRBG
+    # (row 0 = G R) is its "GB" code.
+    return cv2.cvtColor(np.ascontiguousarray(mosaic), cv2.COLOR_BayerGB2RGB)
+
+
+def mosaic_grbg(rgb: np.ndarray) -> np.ndarray:
+    """Sample an (H, W, 3) RGB image onto a GRBG mosaic, (H, W) same dtype."""
+    out = np.empty(rgb.shape[:2], dtype=rgb.dtype)
+    out[0::2, 0::2] = rgb[0::2, 0::2, 1]
+    out[0::2, 1::2] = rgb[0::2, 1::2, 0]
+    out[1::2, 0::2] = rgb[1::2, 0::2, 2]
+    out[1::2, 1::2] = rgb[1::2, 1::2, 1]
+    return out

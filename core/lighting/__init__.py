@@ -1,0 +1,1 @@
+"""Lighting: mirror-ball environment capture and RGB white calibration."""

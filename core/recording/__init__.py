@@ -1,0 +1,1 @@
+"""The AppFusion recording format v1: writer, reader and strict validator."""

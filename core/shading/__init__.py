@@ -1,0 +1,1 @@
+"""Lighting integrals D(n) and S(n, wo; alpha): exact, Haar-wavelet and fast integrators."""

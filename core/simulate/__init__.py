@@ -1,0 +1,1 @@
+"""The virtual Kinect: physically based synthetic scanning sessions with ground truth."""
