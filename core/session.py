@@ -171,10 +171,13 @@ def result_to_dict(result: Any) -> dict:
 
 def result_from_dict(data: dict) -> Any:
     mod_name, _, qual = data.pop("__class__").partition(":")
-    # Classes are looked up inside this package only, whatever name it was imported as.
+    # A result class of this package is looked up under whatever name the package was
+    # imported as now (appfusion.core in the CLI, bl_ext.<repo>.appfusion.core in Blender).
     pkg = __name__.rsplit(".", 1)[0]
-    tail = mod_name.split(".core.", 1)[-1] if ".core." in mod_name else mod_name.split("core.", 1)[-1]
-    cls = getattr(importlib.import_module(f"{pkg}.{tail}"), qual)
+    parts = mod_name.split(".")
+    if "core" in parts:
+        mod_name = ".".join([pkg, *parts[parts.index("core") + 1:]])
+    cls = getattr(importlib.import_module(mod_name), qual)
     names = {f.name for f in dataclasses.fields(cls)}
     return cls(**{k: v for k, v in data.items() if k in names})
 

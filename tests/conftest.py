@@ -5,7 +5,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import tempfile
+
 import pytest
+
+# Blender reads this at `import bpy`: keep the user's own config, scripts and extensions
+# out of every test, whichever test imports bpy first.
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="appfusion-blender-"))
 
 # Keep the two cores for the test itself rather than XLA's and OpenMP's pools.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
@@ -36,3 +42,25 @@ def sevenscenes_dir() -> Path:
 @pytest.fixture
 def meshes_dir() -> Path:
     return shared_path("data", "meshes")
+
+
+@pytest.fixture(scope="session")
+def blender():
+    """bpy with the add-on enabled from this checkout (as the package ``appfusion``).
+
+    One Blender session per process: factory settings are read once; each test that
+    needs a clean scene uses the ``empty_scene`` fixture.
+    """
+    bpy = pytest.importorskip("bpy")
+    import addon_utils
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    addon_utils.enable("appfusion", default_set=True, handle_error=None)
+    yield bpy
+    addon_utils.disable("appfusion", default_set=True, handle_error=None)
+
+
+@pytest.fixture
+def empty_scene(blender):
+    blender.ops.wm.read_homefile(use_empty=True)
+    return blender.context.scene

@@ -1,0 +1,78 @@
+"""Scene-level settings and progress state (small values only; bulk data lives on disk)."""
+import bpy
+
+from ..core.session import STAGES
+
+SOURCE_ITEMS = (
+    ("VIRTUAL", "Virtual Kinect", "Simulated sensor with ground truth (no hardware needed)"),
+    ("RECORDING", "Recording", "An AppFusion recording (.afrec folder) on disk"),
+    ("DEVICE", "Kinect v1", "A Kinect v1 on USB"),
+)
+PRESET_ITEMS = tuple((p, p, f"Virtual Kinect preset '{p}'") for p in (
+    "three-materials", "fig7-ball", "diffuse-only", "spot", "bunny", "white-sheet"))
+INTEGRATOR_ITEMS = (
+    ("fast", "Fast", "Spherical-harmonic diffuse and prefiltered specular (tiny memory)"),
+    ("haar", "Haar wavelets", "The paper's double-product wavelet integrator"),
+    ("exact", "Exact", "Brute-force sum over the environment (reference, slow)"),
+)
+TEXTURE_ITEMS = tuple((str(s), f"{s}²", f"{s} x {s} texels") for s in (512, 1024, 2048, 4096))
+STATE_ITEMS = (
+    ("PENDING", "Pending", ""), ("RUNNING", "Running", ""), ("DONE", "Done", ""),
+    ("SKIPPED", "Skipped", ""), ("CANCELLED", "Cancelled", ""), ("FAILED", "Failed", ""),
+)
+
+
+class AppFusionStageStatus(bpy.types.PropertyGroup):
+    state: bpy.props.EnumProperty(items=STATE_ITEMS, default="PENDING")
+    fraction: bpy.props.FloatProperty(min=0.0, max=1.0, subtype="FACTOR")
+    message: bpy.props.StringProperty()
+
+
+class AppFusionCluster(bpy.types.PropertyGroup):
+    color: bpy.props.FloatVectorProperty(subtype="COLOR", size=3, min=0.0, max=1.0)
+    alpha: bpy.props.FloatProperty(description="Ward roughness alpha")
+    rho_s: bpy.props.FloatVectorProperty(size=3, description="Specular intensity (RGB)")
+    count: bpy.props.IntProperty(description="Points in the cluster")
+
+
+class AppFusionSettings(bpy.types.PropertyGroup):
+    source: bpy.props.EnumProperty(name="Source", items=SOURCE_ITEMS, default="VIRTUAL")
+    recording_path: bpy.props.StringProperty(name="Recording", subtype="DIR_PATH",
+                                             description="Folder of an AppFusion recording (.afrec)")
+    preset: bpy.props.EnumProperty(name="Preset", items=PRESET_ITEMS, default="three-materials")
+    seed: bpy.props.IntProperty(name="Seed", default=0, min=0)
+    frames: bpy.props.IntProperty(name="Frames", default=0, min=0, max=100000,
+                                  description="Virtual Kinect frames in all (0 = preset default)")
+    n_points: bpy.props.IntProperty(name="Points", default=100_000, min=1_000, max=2_000_000)
+    n_clusters: bpy.props.IntProperty(name="Clusters", default=3, min=1, max=16)
+    integrator: bpy.props.EnumProperty(name="Integrator", items=INTEGRATOR_ITEMS, default="fast")
+    texture_size: bpy.props.EnumProperty(name="Texture size", items=TEXTURE_ITEMS, default="2048")
+    output_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH",
+                                         description="Folder for the scan's asset (blank: the data folder)")
+    scan_name: bpy.props.StringProperty(name="Scan name", default="AppFusionScan")
+    active_stage: bpy.props.StringProperty()
+    stages: bpy.props.CollectionProperty(type=AppFusionStageStatus)
+    clusters: bpy.props.CollectionProperty(type=AppFusionCluster)
+    fps: bpy.props.FloatProperty(name="Frames per second")
+    samples: bpy.props.IntProperty(name="Samples")
+    warning: bpy.props.StringProperty(name="Warning")
+    session_dir: bpy.props.StringProperty(description="Where this scan's session state is saved")
+
+    def stage(self, name: str) -> AppFusionStageStatus:
+        """The status row of stage ``name``, created on first use (in stage order)."""
+        if len(self.stages) != len(STAGES):
+            self.stages.clear()
+            for s in STAGES:
+                self.stages.add().name = s
+        return self.stages[STAGES.index(name)]
+
+
+CLASSES = (AppFusionStageStatus, AppFusionCluster, AppFusionSettings)
+
+
+def attach():
+    bpy.types.Scene.appfusion = bpy.props.PointerProperty(type=AppFusionSettings)
+
+
+def detach():
+    del bpy.types.Scene.appfusion

@@ -1,0 +1,77 @@
+"""Accuracy figures against ground truth, shared by tests, the report and `evaluate`."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+
+def align_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Least-squares rigid transform (Kabsch/Umeyama without scale) mapping src to dst.
+
+    src, dst: (M, 3). Returns (4, 4).
+    """
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    H = (src - mu_s).T @ (dst - mu_d)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, mu_d - R @ mu_s
+    return T
+
+
+def ate_rmse_m(T_est: np.ndarray, T_gt: np.ndarray, align: bool = True) -> float:
+    """Absolute trajectory error: RMSE of camera positions in metres.
+
+    T_est, T_gt: (M, 4, 4) poses of the same frames. With ``align`` the estimate is first
+    rigidly aligned to the truth (needed when the estimate lives in another frame, e.g.
+    the first camera's when no board was seen).
+    """
+    p_est, p_gt = T_est[:, :3, 3], T_gt[:, :3, 3]
+    if align and len(p_est) >= 3:
+        A = align_rigid(p_est, p_gt)
+        p_est = p_est @ A[:3, :3].T + A[:3, 3]
+    return float(np.sqrt(np.mean(np.sum((p_est - p_gt) ** 2, axis=1))))
+
+
+def best_label_matching(labels: np.ndarray, truth: np.ndarray, k_est: int, k_true: int) -> tuple[dict, float]:
+    """The estimated-to-true cluster mapping that maximises agreement, and that agreement.
+
+    labels, truth: (N,) ints. Exhaustive over assignments (k is small, at most ~8).
+    Returns ({est: true}, fraction of points correctly labelled).
+    """
+    conf = np.zeros((k_est, k_true), np.int64)
+    np.add.at(conf, (labels, truth), 1)
+    best, best_map = -1, {}
+    if k_est <= k_true:
+        for perm in itertools.permutations(range(k_true), k_est):
+            score = sum(conf[e, t] for e, t in enumerate(perm))
+            if score > best:
+                best, best_map = score, dict(enumerate(perm))
+    else:
+        for perm in itertools.permutations(range(k_est), k_true):
+            score = sum(conf[e, t] for t, e in enumerate(perm))
+            if score > best:
+                best, best_map = score, {e: t for t, e in enumerate(perm)}
+        # Surplus estimated clusters map to their majority true cluster.
+        for e in range(k_est):
+            best_map.setdefault(e, int(conf[e].argmax()))
+        best = sum(conf[e, t] for e, t in best_map.items())
+    return best_map, float(best) / max(1, len(labels))
+
+
+def relative_error(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """|est - truth| / |truth| elementwise."""
+    truth = np.asarray(truth, np.float64)
+    return np.abs(np.asarray(est, np.float64) - truth) / np.maximum(np.abs(truth), 1e-12)
+
+
+def psnr_db(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None, peak: float | None = None) -> float:
+    """PSNR of img against ref over mask; peak defaults to ref's maximum over the mask."""
+    img, ref = np.asarray(img, np.float64), np.asarray(ref, np.float64)
+    m = np.ones(ref.shape[:2], bool) if mask is None else mask.astype(bool)
+    diff = (img - ref)[m]
+    mse = float(np.mean(diff ** 2))
+    peak = float(ref[m].max()) if peak is None else peak
+    return float("inf") if mse == 0 else 10.0 * np.log10(peak * peak / mse)

@@ -1,0 +1,116 @@
+"""report.json: timings, frame counts, dropped frames and accuracy against ground truth."""
+from __future__ import annotations
+
+import platform
+import time
+
+import numpy as np
+
+from . import accuracy
+
+# Targets the issues set, shown beside each figure.
+TARGETS = {
+    "ate_m": ("<=", 0.005), "board_translation_m": ("<=", 0.002),
+    "label_accuracy": (">=", 0.95), "alpha_rel_err_max": ("<=", 0.05),
+    "rho_d_rmse": ("<=", 0.03), "rho_s_rel_err_max": ("<=", 0.15),
+}
+
+
+def build(sess, src, missing: dict, failed: str | None, total_s: float) -> dict:
+    """The report of one session run. Accuracy is added when ``src`` has ground truth."""
+    rep = {
+        "ok": failed is None and not missing,
+        "failed": failed,
+        "missing_stages": missing,
+        "stages_done": list(sess.done),
+        "timings_s": dict(sess.timings_s),
+        "total_s": total_s,
+        "warnings": {k: v for k, v in sess.warnings.items() if v},
+        "frames": frame_counts(src),
+        "machine": {"python": platform.python_version(), "node": platform.node(),
+                    "processor": platform.processor() or platform.machine()},
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    gt = getattr(src, "groundtruth", None)
+    if gt is not None:
+        rep["accuracy"] = accuracy_figures(sess.results, gt, src.meta)
+    return rep
+
+
+def frame_counts(src) -> dict:
+    """Frames per phase and stream, and dropped frames, from the source's index if it has one."""
+    index = getattr(src, "index", None)
+    if index is None:
+        return {}
+    counts: dict = {}
+    dropped = 0
+    for rec in index:
+        key = f"{rec['phase']}/{rec['stream']}"
+        counts[key] = counts.get(key, 0) + 1
+        dropped += int(rec.get("dropped_packets", 0) > 0)
+    return {"by_phase_stream": counts, "total": len(index), "with_dropped_packets": dropped,
+            "dropped_frames": int(getattr(src, "dropped_frames", 0))}
+
+
+def accuracy_figures(results: dict, gt, meta: dict) -> dict:
+    """Figures for each stage that ran, against the recording's ground truth."""
+    out: dict = {}
+    geo = results.get("geometry")
+    poses = gt.poses() if callable(getattr(gt, "poses", None)) else getattr(gt, "poses", None)
+    if geo is not None and poses:
+        ids = [i for i in geo.frame_ids.tolist() if int(i) in poses]
+        if len(ids) >= 3:
+            sel = np.isin(geo.frame_ids, ids)
+            T_gt = np.stack([poses[int(i)] for i in geo.frame_ids[sel]])
+            out["ate_m"] = accuracy.ate_rmse_m(geo.T_board_depth[sel], T_gt, align=not geo.board_found)
+    obj = gt.object() if callable(getattr(gt, "object", None)) else getattr(gt, "object", None)
+    refl = results.get("reflectance")
+    if obj is not None and geo is not None and refl is not None:
+        truth = _nearest_vertex_values(geo.points_board, obj["vertices"], obj["cluster"])
+        k_true = int(obj["cluster"].max()) + 1
+        mapping, acc = accuracy.best_label_matching(refl.labels, truth, len(refl.alpha), k_true)
+        out["label_accuracy"] = acc
+        alpha_true = np.array([obj["alpha"][obj["cluster"] == c].mean() for c in range(k_true)])
+        rel = [float(accuracy.relative_error(refl.alpha[e], alpha_true[t])) for e, t in mapping.items()]
+        out["alpha_rel_err"] = rel
+        out["alpha_rel_err_max"] = max(rel) if rel else None
+        alb = results.get("albedo")
+        if alb is not None:
+            rho_d_true = _nearest_vertex_values(geo.points_board, obj["vertices"], obj["rho_d"])
+            seen = alb.seen_count >= 5
+            if seen.any():
+                out["rho_d_rmse"] = np.sqrt(((alb.rho_d[seen] - rho_d_true[seen]) ** 2).mean(0)).tolist()
+            rs_true = np.array([obj["rho_s"][obj["cluster"] == c].mean(0) for c in range(k_true)])
+            rel_s = [float(np.max(accuracy.relative_error(alb.rho_s[e], rs_true[t]))) for e, t in mapping.items()
+                     if np.max(rs_true[t]) > 0]
+            out["rho_s_rel_err"] = rel_s
+            out["rho_s_rel_err_max"] = max(rel_s) if rel_s else None
+    return out
+
+
+def _nearest_vertex_values(points: np.ndarray, vertices: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Ground-truth per-vertex values at the estimated points (nearest vertex)."""
+    import open3d as o3d
+
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.asarray(vertices, np.float32)))
+    nns.knn_index()
+    idx, _ = nns.knn_search(o3d.core.Tensor(np.asarray(points, np.float32)), 1)
+    return np.asarray(values)[idx.numpy()[:, 0]]
+
+
+def accuracy_table(report: dict) -> str:
+    """A short text table of the accuracy figures and their targets."""
+    acc = report.get("accuracy") or {}
+    lines = ["figure                     value        target"]
+    for key, val in acc.items():
+        if isinstance(val, list):
+            shown = ", ".join(f"{v:.4g}" for v in val)
+        elif val is None:
+            shown = "n/a"
+        else:
+            shown = f"{val:.4g}"
+        op, tgt = TARGETS.get(key, ("", None))
+        lines.append(f"{key:26s} {shown:12s} {op + ' ' + str(tgt) if tgt is not None else ''}")
+    if report.get("missing_stages"):
+        lines.append("still missing: " + "; ".join(f"{k} ({v})" for k, v in report["missing_stages"].items()))
+    return "\n".join(lines)

@@ -1,0 +1,4 @@
+"""Operator classes: thin wrappers that validate input and call appfusion_addon."""
+from . import check, stage
+
+CLASSES = check.CLASSES + stage.CLASSES

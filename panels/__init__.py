@@ -1,0 +1,4 @@
+"""Panel classes: draw state, never compute."""
+from . import main
+
+CLASSES = main.CLASSES
