@@ -12,6 +12,7 @@ from pathlib import Path
 
 from ..core.session import STAGES, Progress, Session, Settings, StageOrderError
 from ..core.sources import open_source
+from .preview import PreviewState, cluster_palette
 
 
 @dataclass
@@ -20,6 +21,7 @@ class LiveScan:
     started_at: float = field(default_factory=time.perf_counter)
     frames_seen: int = 0
     tick_times_s: list[float] = field(default_factory=list)
+    preview: PreviewState = field(default_factory=PreviewState)
 
 
 _LIVE: dict[str, LiveScan] = {}
@@ -59,6 +61,13 @@ def get_or_open(scene, data_folder: str | None = None, device_index: int = 0) ->
     return live
 
 
+def attach(scene, session: Session) -> LiveScan:
+    """Use an already-built Session for this scene (scripts and tests)."""
+    close(scene)
+    live = _LIVE[scene.name] = LiveScan(session)
+    return live
+
+
 def close(scene) -> None:
     live = _LIVE.pop(scene.name, None)
     if live is not None:
@@ -76,11 +85,35 @@ def start_stage(scene, stage: str, **open_kw) -> LiveScan:
 
 
 def apply_progress(props, p: Progress) -> None:
+    """Progress figures into the scene's properties (what the panel draws)."""
     row = props.stage(p.stage)
     row.fraction = max(0.0, min(1.0, float(p.fraction)))
     row.message = p.message[:200]
     if p.warnings:
         props.warning = p.warnings[-1][:200]
+    pv = p.preview or {}
+    if "fps" in pv:
+        props.fps = float(pv["fps"])
+    if "samples" in pv:
+        props.samples = int(pv["samples"])
+    if "alpha" in pv:
+        alpha = list(pv["alpha"])
+        counts = list(pv.get("cluster_counts", [0] * len(alpha)))
+        palette = cluster_palette(len(alpha))
+        while len(props.clusters) > len(alpha):
+            props.clusters.remove(len(props.clusters) - 1)
+        while len(props.clusters) < len(alpha):
+            props.clusters.add()
+        for k, c in enumerate(props.clusters):
+            c.alpha, c.count, c.color = float(alpha[k]), int(counts[k]), palette[k].tolist()
+    if "rho_s" in pv:
+        for c, rs in zip(props.clusters, pv["rho_s"]):
+            c.rho_s = [float(x) for x in rs]
+
+
+def _points(session: Session):
+    geo = session.results.get("geometry")
+    return getattr(geo, "points_board", None)
 
 
 def tick(scene, budget_s: float = 0.02) -> bool:
@@ -98,6 +131,8 @@ def tick(scene, budget_s: float = 0.02) -> bool:
     live.tick_times_s.append(time.perf_counter() - t0)
     if p is not None:
         apply_progress(props, p)
+        live.preview.update(scene, props.scan_name, _points(live.session), p.preview or {},
+                            force=live.session.active is None)
     if live.session.active is None:
         row = props.stage(stage)
         row.state = "DONE" if live.session.results.get(stage) is not None else "SKIPPED"
