@@ -1,0 +1,155 @@
+"""Half-angle BRDF Sample Accumulation Buffers (HBSAB, paper §5.1, eq. 3).
+
+An HBSAB discretises the half vector h over the octahedral hemisphere square of
+``core/sphere_map.py`` (res x res entries, flat index row * res + col). Each entry keeps
+a running weighted average v with weight w (eq. 3). Eq. 3 is kept as sums, so that a
+whole frame's samples land in one scatter-add and node buffers are plain sums of their
+children's::
+
+    W = sum w,  WV = sum w v,          v = WV / W
+
+Three more running sums ride along, each an average with the same weights:
+
+    WQ = sum w q,  q = cos(theta_h) / sqrt(cos(theta_i) cos(theta_o))
+
+    the ratio of the true bistatic Ward lobe to the paper's wi = wo = h lobe, which the
+    bistatic fit option uses (:mod:`.fit`);
+
+    WU, WT = sum w (u, v)
+
+    the centroid of the samples' half vectors in the square, so the fit sees where an
+    entry's samples fell rather than the entry's centre.
+
+A buffer is a float32 array (..., res * res, NCH). Samples whose wi or wo is grazing
+(cos <= min_cos), whose value or directions are not finite, or that are padding, get
+weight 0 and add nothing, so NaN and inf never enter a buffer.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+W, WV, WQ, WU, WT = range(5)
+NCH = 5
+
+
+@dataclass(frozen=True)
+class HbsabConfig:
+    """res: entries per side of the square; min_cos: grazing threshold on cos(theta_i) and cos(theta_o)."""
+
+    res: int = 32
+    min_cos: float = 0.15
+
+    def __post_init__(self):
+        if not 4 <= int(self.res) <= 512:
+            raise ValueError(f"HBSAB res={self.res}: must be between 4 and 512")
+        if not 0.0 <= float(self.min_cos) < 1.0:
+            raise ValueError(f"HBSAB min_cos={self.min_cos}: must be in [0, 1)")
+
+
+def empty(n_buffers: int, res: int) -> np.ndarray:
+    """Zeroed buffers (n_buffers, res * res, NCH) float32."""
+    return np.zeros((int(n_buffers), int(res) * int(res), NCH), np.float32)
+
+
+# ---------------------------------------------------------------- octahedral square (jax)
+
+def hemi_to_square(d: jnp.ndarray) -> jnp.ndarray:
+    """jax twin of ``sphere_map.hemi_to_square``: directions (..., 3) -> uv (..., 2)."""
+    l1 = jnp.sum(jnp.abs(d), -1, keepdims=True)
+    p = d / jnp.where(l1 > 0, l1, 1.0)
+    return jnp.stack([(p[..., 0] + p[..., 1] + 1.0) * 0.5, (p[..., 0] - p[..., 1] + 1.0) * 0.5], -1)
+
+
+def square_to_hemi(uv: jnp.ndarray) -> jnp.ndarray:
+    """jax twin of ``sphere_map.square_to_hemi``: uv (..., 2) -> unit directions (..., 3)."""
+    s = uv[..., 0] * 2.0 - 1.0
+    t = uv[..., 1] * 2.0 - 1.0
+    px, py = (s + t) * 0.5, (s - t) * 0.5
+    p = jnp.stack([px, py, 1.0 - jnp.abs(px) - jnp.abs(py)], -1)
+    return p / jnp.linalg.norm(p, axis=-1, keepdims=True)
+
+
+def texel_of(uv: jnp.ndarray, res: int) -> jnp.ndarray:
+    """uv (..., 2) -> flat entry index (...,) int32, as ``sphere_map.texel_index``."""
+    ij = jnp.clip(jnp.floor(uv * res).astype(jnp.int32), 0, res - 1)
+    return ij[..., 1] * res + ij[..., 0]
+
+
+def entry_centres(res: int) -> np.ndarray:
+    """uv of every entry centre, (res * res, 2) float32 in flat order."""
+    c = (np.arange(res) + 0.5) / res
+    u, v = np.meshgrid(c, c)
+    return np.stack([u.ravel(), v.ravel()], -1).astype(np.float32)
+
+
+def local_frames(normals: np.ndarray) -> np.ndarray:
+    """Right-handed orthonormal frames (N, 3, 3), rows (tangent, bitangent, normal).
+
+    The tangent is a fixed function of the normal (the branchless construction of
+    Duff et al. 2017), so neighbouring points agree and their buffers can be averaged.
+    """
+    n = np.asarray(normals, np.float64)
+    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    sign = np.where(n[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    t = np.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], -1)
+    bt = np.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], -1)
+    return np.stack([t, bt, n], 1).astype(np.float32)
+
+
+# ---------------------------------------------------------------- samples -> buffers
+
+def sample_rows(wi: jnp.ndarray, wo: jnp.ndarray, value: jnp.ndarray, valid: jnp.ndarray,
+                res: int, min_cos: float) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Local-frame samples -> (entry (S,) int32, row (S, NCH) float32) to add into a buffer.
+
+    wi, wo: (S, 3) unit directions in the point's local frame (normal = +z);
+    value: (S,) the sample's reflectance value; valid: (S,) bool (False = padding).
+    """
+    ci, co = wi[:, 2], wo[:, 2]
+    ok = valid & (ci > min_cos) & (co > min_cos) & jnp.isfinite(value)
+    ok &= jnp.all(jnp.isfinite(wi), -1) & jnp.all(jnp.isfinite(wo), -1)
+    h = wi + wo
+    h = h / jnp.maximum(jnp.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
+    h = jnp.where(ok[:, None], h, jnp.array([0.0, 0.0, 1.0], h.dtype))
+    uv = hemi_to_square(h)
+    q = h[:, 2] / jnp.sqrt(jnp.maximum(ci * co, 1e-12))
+    w = jnp.where(ok, co, 0.0)
+    v = jnp.where(ok, value, 0.0)
+    row = jnp.stack([w, w * v, w * jnp.where(ok, q, 0.0), w * uv[:, 0], w * uv[:, 1]], -1)
+    return texel_of(uv, res), row.astype(jnp.float32)
+
+
+@partial(jax.jit, static_argnames=("res", "min_cos"), donate_argnums=(0,))
+def update(sums: jnp.ndarray, buf: jnp.ndarray, wi: jnp.ndarray, wo: jnp.ndarray,
+           value: jnp.ndarray, valid: jnp.ndarray, res: int, min_cos: float) -> jnp.ndarray:
+    """Add samples into buffers in one scatter-add (eq. 3 as running sums).
+
+    sums: (B, res * res, NCH) float32, donated (updated in place);
+    buf: (S,) int32 which buffer each sample goes to; the rest as :func:`sample_rows`.
+    """
+    entry, row = sample_rows(wi, wo, value, valid, res, min_cos)
+    return sums.at[buf, entry].add(row, mode="drop")
+
+
+# ---------------------------------------------------------------- reading buffers
+
+def averages(sums: jnp.ndarray) -> dict[str, jnp.ndarray]:
+    """Running averages of buffers (..., E, NCH): ``w``, ``v``, ``q`` (...,E), ``uv`` (..., E, 2).
+
+    Entries with no weight read v = 0, q = 1 and uv = the entry centre.
+    """
+    e = sums.shape[-2]
+    res = int(round(e ** 0.5))
+    w = sums[..., W]
+    has = w > 0
+    inv = jnp.where(has, 1.0 / jnp.where(has, w, 1.0), 0.0)
+    centre = jnp.asarray(entry_centres(res))
+    uv = jnp.where(has[..., None], sums[..., WU:WT + 1] * inv[..., None], centre)
+    return {"w": w, "v": sums[..., WV] * inv, "q": jnp.where(has, sums[..., WQ] * inv, 1.0), "uv": uv}

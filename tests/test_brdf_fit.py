@@ -1,0 +1,78 @@
+from functools import lru_cache
+
+import jax.numpy as jnp
+import numpy as np
+
+from appfusion.core.brdf import hbsab, sim51
+from appfusion.core.brdf.fit import FitConfig, diffuse_level, fit, fit_many
+from appfusion.core.brdf.ward import ward_brdf
+
+RES = 32
+
+
+BATCH = 100_000
+
+
+@lru_cache(maxsize=None)
+def _noisy_buffer(alpha, n, rel_noise, seed, rho_d=0.3, rho_s=0.2):
+    """Kinect-like samples with multiplicative speckle noise, one buffer (E, NCH)."""
+    rng = np.random.default_rng(seed)
+    s = jnp.asarray(hbsab.empty(1, RES))
+    for start in range(0, n, BATCH):
+        wi, wo = sim51.random_pairs(rng, BATCH, 0.5, 0.075)
+        val = np.asarray(ward_brdf(rho_d, rho_s, jnp.float32(alpha), jnp.asarray(wi), jnp.asarray(wo)))
+        val = val * (1.0 + rel_noise * rng.normal(size=BATCH)).astype(np.float32)
+        valid = np.arange(BATCH) < n - start
+        s = hbsab.update(s, jnp.zeros(BATCH, jnp.int32), jnp.asarray(wi), jnp.asarray(wo),
+                         jnp.asarray(val), jnp.asarray(valid), res=RES, min_cos=0.15)
+    return s[0]
+
+
+def test_noise_free_recovers_alpha_and_rho():
+    cfg = sim51.Sim51Config(res=RES, n_samples=300_000, batch=BATCH)
+    for a in (0.08, 0.3):
+        r = fit(jnp.asarray(sim51.fill_buffer(a, cfg)[0]), FitConfig(w_min=1e-3, diffuse="fit", bistatic=True))
+        assert bool(r["ok"])
+        assert abs(float(r["alpha"]) - a) / a < 5e-3
+        assert abs(float(r["rho_s"]) - cfg.rho_s) / cfg.rho_s < 0.02
+        assert abs(float(r["diffuse"]) - cfg.rho_d / np.pi) < 1e-4
+
+
+def test_noisy_fit_sigma_and_vmapped_batch():
+    bufs = jnp.stack([_noisy_buffer(0.15, 100_000, 0.45, 1), _noisy_buffer(0.4, 200_000, 0.45, 2)])
+    cfg = FitConfig(w_min=5.0, diffuse="fit")
+    many = fit_many(bufs, cfg)
+    for k, a in enumerate((0.15, 0.4)):
+        one = fit(bufs[k], cfg)
+        assert np.isclose(float(one["alpha"]), float(many["alpha"][k]), rtol=1e-4)
+        err = abs(float(many["alpha"][k]) - a)
+        assert err / a < 0.05
+        sig = float(many["alpha_sigma"][k])
+        assert 0 < sig < 0.05 and err < 5 * sig + 2e-3
+        assert float(many["rms"][k]) > 0
+
+
+def test_diffuse_min_is_biased_by_noise_percentile_less_fit_least():
+    buf = _noisy_buffer(0.4, 200_000, 0.45, 2)
+    true_d = 0.3 / np.pi
+    got = {d: fit(buf, FitConfig(w_min=5.0, diffuse=d)) for d in ("min", "percentile", "fit")}
+    err = {d: abs(float(r["diffuse"]) - true_d) for d, r in got.items()}
+    assert float(got["min"]["diffuse"]) < float(got["percentile"]["diffuse"]) < true_d
+    assert err["fit"] < err["percentile"] < err["min"] and err["fit"] < 2e-3
+    # A diffuse level set too low leaves a pedestal that the fit reads as a broader lobe.
+    assert float(got["min"]["alpha"]) > float(got["percentile"]["alpha"]) > 0.4
+    assert abs(float(got["fit"]["alpha"]) - 0.4) < 0.02
+
+
+def test_diffuse_level_known_answer():
+    v = jnp.asarray([5.0, 1.0, 3.0, 2.0, 4.0, -9.0])
+    m = jnp.asarray([True, True, True, True, True, False])
+    assert float(diffuse_level(v, m, FitConfig())) == 1.0
+    assert float(diffuse_level(v, m, FitConfig(diffuse="percentile", percentile=50.0))) == 3.0
+    assert float(diffuse_level(v, jnp.zeros(6, bool), FitConfig())) == 0.0
+
+
+def test_too_few_samples_is_not_ok():
+    buf = _noisy_buffer(0.2, 300, 0.0, 4)
+    r = fit(buf, FitConfig(w_min=5.0, diffuse="fit"))
+    assert not bool(r["ok"]) and int(r["n_samples"]) < 12
