@@ -90,6 +90,7 @@ class LiveSource:
     def start(self, streams: tuple[str, ...] = ("depth", "ir")) -> None:
         self._t0 = time.monotonic() if self._t0 is None else self._t0
         if self.device.motor is not None and self._motor_thread is None:
+            self._read_accel()       # so that the first frame already carries gravity
             self._motor_thread = threading.Thread(target=self._poll_motor, daemon=True, name="kinect-accel")
             self._motor_thread.start()
         self.device.start(streams, self._on_frame)
@@ -124,13 +125,16 @@ class LiveSource:
                 extra["accel_m_s2"] = self._accel
             self.recorder.submit(PendingFrame(fr.stream, self.phase, round(t, 6), fr.data, DECODERS[fr.stream], extra))
 
+    def _read_accel(self) -> None:
+        try:
+            self._accel = [round(float(v), 4) for v in self.device.motor.read_state().accel_m_s2]
+        except KinectError:
+            pass   # a missed reading keeps the previous one
+
     def _poll_motor(self) -> None:
         while not self._done:
-            try:
-                self._accel = [round(float(v), 4) for v in self.device.motor.read_state().accel_m_s2]
-            except KinectError:
-                pass
             time.sleep(self._motor_poll_s)
+            self._read_accel()
 
     def _device_error(self, err: Exception) -> None:
         # The device is gone: write what arrived, then let frames() raise.

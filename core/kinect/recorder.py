@@ -1,7 +1,7 @@
 """Raw frames to disk first: a writer thread fed by a bounded queue.
 
 The stream thread calls :meth:`Recorder.submit`, which never blocks: when the queue is full
-(the disk fell behind) the frame is counted as dropped, and the next frame written on that
+(the disk fell behind) the frame is counted as dropped, and the next frame accepted on that
 stream carries ``dropped_frames_before`` in its frames.jsonl line. Only after a frame's PNG
 and line are on disk is it handed to ``on_written`` (the pipeline), so whatever the pipeline
 sees is already recorded.
@@ -62,11 +62,16 @@ class Recorder:
         with self._lock:
             self.stats.submitted += 1
             if not self._closed:
+                n = self._dropped_since.get(item.stream, 0)
                 try:
                     self._q.put_nowait(item)
-                    return True
                 except queue.Full:
                     pass
+                else:
+                    if n:   # the first frame accepted after a gap says how many are missing
+                        item.extra["dropped_frames_before"] = item.extra.get("dropped_frames_before", 0) + n
+                        del self._dropped_since[item.stream]
+                    return True
             self.stats.dropped += 1
             self._dropped_since[item.stream] = self._dropped_since.get(item.stream, 0) + 1
             return False
@@ -83,10 +88,6 @@ class Recorder:
             try:
                 image = item.decode(item.payload) if item.decode else np.asarray(item.payload)
                 extra = dict(item.extra)
-                with self._lock:
-                    n = self._dropped_since.pop(item.stream, 0)
-                if n:
-                    extra["dropped_frames_before"] = extra.get("dropped_frames_before", 0) + n
                 i = self.writer.write_frame(item.stream, item.phase, item.t, image, **extra)
             except Exception as e:   # a full disk must not kill the stream thread
                 self.stats.failed += 1
