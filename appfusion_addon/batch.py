@@ -23,6 +23,18 @@ def _log(msg: str) -> None:
     print(msg, flush=True)
 
 
+def progress_printer(prefix: str, log=_log, step: float = 0.1):
+    """A progress(done, total) callback that logs every ``step`` of the way."""
+    state = {"next": 0.0}
+
+    def report(done: int, total: int) -> None:
+        frac = done / max(total, 1)
+        if frac >= state["next"] or done == total:
+            log(f"[{prefix}] {done}/{total} frames")
+            state["next"] = frac + step
+    return report
+
+
 def _fingerprint(meta: dict) -> str:
     return hashlib.sha256(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -147,7 +159,7 @@ def demo(out: str | Path, frames: int | None = None, settings: Settings | None =
     if force or not (rec / "frames.jsonl").is_file():
         log(f"[demo] simulating the virtual Kinect session '{preset}' -> {rec}")
         simulate_recording(preset, rec, seed=(settings.seed if settings else 0), frames=frames,
-                           progress=lambda msg: log(f"[simulate] {msg}"))
+                           progress=progress_printer("simulate", log), overwrite=True)
     log(f"[demo] simulation ready in {time.perf_counter() - t0:.1f} s")
     report = scan(str(rec), out / "asset", settings=settings, force=True, log=log)
     report["output_dir"] = str(out / "asset")

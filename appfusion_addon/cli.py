@@ -100,11 +100,14 @@ def _cmd_test(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
-    from ..core.simulate.session import simulate_recording
+    from ..core.simulate.session import PRESETS, simulate_recording
+    from .batch import progress_printer
 
+    if args.preset not in PRESETS:
+        raise ValueError(f"--preset {args.preset!r} is not one of {', '.join(PRESETS)}")
     t0 = time.perf_counter()
     path = simulate_recording(args.preset, args.out, seed=args.seed, frames=args.frames,
-                              progress=lambda msg: print(f"[simulate] {msg}", flush=True))
+                              progress=progress_printer("simulate"))
     print(f"[simulate] wrote {path} in {time.perf_counter() - t0:.1f} s", flush=True)
     return 0
 
