@@ -2,10 +2,12 @@
 
 Diffuse: D(n) = 1/pi * sum_j L_j max(0, n . w_j) dOmega_j, summed exactly over a
 solid-angle-averaged copy of the map and tabulated over normals (it is smooth).
-Specular: S(n, wo; alpha) = integral of L(wi) f_ward cos(theta_i) dwi by importance
-sampling the Ward lobe (``reflectance.sample_ward``) with stratified samples, each
-reading a pre-averaged level of the map whose texels match its footprint (filtered
-importance sampling), so a few dozen samples give a low-noise, nearly unbiased value.
+Specular: S(n, wo; alpha) = integral of L(wi) f_ward cos(theta_i) dwi, estimated per
+point without bias by multiple importance sampling (balance heuristic): half the
+samples follow the Ward lobe (``reflectance.sample_ward``), half the map's brightness
+(texels drawn by luminance x solid angle, uniform within the texel), so narrow lobes
+and small bright lights both converge in a few dozen samples. The map is read as
+piecewise constant per texel, exactly what groundtruth/environment.exr holds.
 Independent of ``core/shading`` by design.
 """
 from __future__ import annotations
@@ -13,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import environment as envmod
-from .reflectance import sample_ward
+from .reflectance import normalize, sample_ward, ward
 
 
 class EnvLighting:
@@ -22,23 +24,24 @@ class EnvLighting:
     def __init__(self, radiance: np.ndarray, diffuse_height: int = 64, specular_samples: int = 32):
         self.radiance = np.asarray(radiance, np.float32)
         H = self.radiance.shape[0]
-        if self.radiance.shape != (H, 2 * H, 3) or H & (H - 1):
-            raise ValueError(f"environment must be (H, 2H, 3) with H a power of two, got {self.radiance.shape}")
-        self.levels = [self.radiance]
-        while self.levels[-1].shape[0] > 4:
-            self.levels.append(envmod.downsample(self.levels[-1]))
-        # all levels in one flat array so a sample at any level is one gather
-        self._atlas = np.concatenate([l.reshape(-1, 3) for l in self.levels])
-        sizes = [l.shape[0] * l.shape[1] for l in self.levels]
-        self._offset = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-        self._height = np.array([l.shape[0] for l in self.levels], np.int64)
-        self.texel_sr = 4.0 * np.pi / (H * 2 * H)  # mean texel solid angle of level 0
+        if self.radiance.shape != (H, 2 * H, 3):
+            raise ValueError(f"environment must be (H, 2H, 3), got {self.radiance.shape}")
+        if specular_samples < 2 or specular_samples % 2:
+            raise ValueError(f"specular_samples must be even and >= 2, got {specular_samples}")
         self.samples = specular_samples
+        self._flat = self.radiance.reshape(-1, 3)
+        sr = envmod.pixel_solid_angles(H, 2 * H).reshape(-1)
+        lum = self._flat @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+        # mostly by brightness, a little by area so every texel can be drawn
+        w = 0.9 * lum * sr / max(float((lum * sr).sum()), 1e-30) + 0.1 * sr / sr.sum()
+        self._texel_p = w / w.sum()
+        self._cdf = np.cumsum(self._texel_p)
+        self._texel_sr = sr
         self.diffuse_table = self._diffuse_table(diffuse_height)
 
     def _diffuse_table(self, height: int) -> np.ndarray:
         src = self.radiance
-        while src.shape[0] > height:
+        while src.shape[0] > height and src.shape[0] % 2 == 0:
             src = envmod.downsample(src)
         w = envmod.pixel_directions(*src.shape[:2]).reshape(-1, 3).astype(np.float32)
         weighted = (src.reshape(-1, 3) * envmod.pixel_solid_angles(*src.shape[:2]).reshape(-1, 1) / np.pi)
@@ -49,56 +52,65 @@ class EnvLighting:
         return table.reshape(height, 2 * height, 3)
 
     def background(self, d: np.ndarray) -> np.ndarray:
-        """Radiance seen along directions d (..., 3)."""
+        """Radiance seen along directions d (..., 3) (bilinear, for what the camera sees)."""
         return envmod.lookup(self.radiance, d)
 
     def diffuse(self, n: np.ndarray) -> np.ndarray:
         """D(n) for unit normals (..., 3) -> (..., 3)."""
         return envmod.lookup(self.diffuse_table, n)
 
-    def _bilinear(self, row0: np.ndarray, col0: np.ndarray, lev: np.ndarray) -> np.ndarray:
-        """Bilinear read of level ``lev`` (N,) int at level-0 coordinates (row0, col0)."""
-        H = self._height[lev]
-        W = 2 * H
-        scale = self._height[0] / H
-        r = np.clip(row0 / scale - 0.5, 0.0, H - 1.0)
-        c = col0 / scale - 0.5
-        r0 = np.minimum(r.astype(np.int64), H - 2)
-        c0 = np.floor(c).astype(np.int64)
-        fr, fc = (r - r0)[:, None], (c - c0)[:, None]
-        c0 %= W
-        c1 = (c0 + 1) % W
-        top = self._offset[lev] + r0 * W
-        idx = np.stack([top + c0, top + c1, top + W + c0, top + W + c1])
-        t00, t01, t10, t11 = np.take(self._atlas, idx, axis=0)  # np.take: much faster than a[idx]
-        return (t00 * (1 - fc) + t01 * fc) * (1 - fr) + (t10 * (1 - fc) + t11 * fc) * fr
+    def _texel(self, d: np.ndarray) -> np.ndarray:
+        H = self.radiance.shape[0]
+        row, col = envmod.direction_to_pixel(d, H, 2 * H)
+        return np.minimum(row.astype(np.int64), H - 1) * (2 * H) + (col.astype(np.int64) % (2 * H))
 
-    def _filtered(self, d: np.ndarray, level: np.ndarray) -> np.ndarray:
-        """Radiance along d (N, 3) averaged over about 4^level texels, trilinear in level."""
-        level = np.clip(level, 0.0, len(self.levels) - 1.0)
-        l0 = np.minimum(np.floor(level).astype(np.int64), len(self.levels) - 2)
-        f = (level - l0)[:, None]
-        row, col = envmod.direction_to_pixel(d, self._height[0], 2 * self._height[0])
-        return self._bilinear(row, col, l0) * (1 - f) + self._bilinear(row, col, l0 + 1) * f
+    def _sample_texels(self, u: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Directions (..., 3) drawn by texel probability (u), uniform in solid angle inside it (v, w)."""
+        H = self.radiance.shape[0]
+        W = 2 * H
+        k = np.minimum(np.searchsorted(self._cdf, u * self._cdf[-1]), len(self._cdf) - 1)
+        row, col = k // W, k % W
+        c0, c1 = np.cos(row * np.pi / H), np.cos((row + 1) * np.pi / H)
+        cz = c0 + (c1 - c0) * v
+        az = -np.pi + (col + w) * (2 * np.pi / W)
+        sz = np.sqrt(np.clip(1 - cz * cz, 0, 1))
+        return np.stack([sz * np.cos(az), sz * np.sin(az), cz], -1), k
 
     def specular(self, n: np.ndarray, wo: np.ndarray, alpha: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """S(n, wo; alpha) per point: n, wo (N, 3) unit, alpha (N,) -> (N, 3).
 
-        Stratified samples (a 4 x S/4 grid) with a random shift per point.
+        Stratified samples with a random shift per point, half per strategy.
         """
-        N, S = n.shape[0], self.samples
+        N, half = n.shape[0], self.samples // 2
         if N == 0:
             return np.zeros((0, 3))
-        su, sv = 4, S // 4
-        g1 = (np.arange(S) % su) / su
-        g2 = (np.arange(S) // su) / sv
-        jitter = rng.random((N, 2))
-        u1 = 1.0 - ((g1[None, :] + jitter[:, :1] / su) % 1.0)  # in (0, 1]
-        u2 = (g2[None, :] + jitter[:, 1:] / sv) % 1.0
-        wi, weight, pdf = sample_ward(alpha, n, wo, u1, u2)
-        ok = weight > 0
-        footprint = 1.0 / (S * np.maximum(pdf[ok], 1e-12))
-        level = 0.5 * np.log2(np.maximum(footprint / self.texel_sr, 1.0))
-        L = np.zeros(wi.shape)
-        L[ok] = self._filtered(wi[ok], level)
-        return (L * weight[..., None]).sum(1) / S
+        grid = (np.arange(half) + 0.5) / half
+        j = rng.random((N, 5))
+        u1 = 1.0 - ((grid[None, :] + j[:, :1] / half) % 1.0)  # in (0, 1]
+        u2 = (np.arange(half)[None, :] * 0.618034 + j[:, 1:2]) % 1.0
+        alpha = np.asarray(alpha, np.float64)
+        count_b = count_l = float(half)
+        # lobe samples
+        wi_b, weight_b, pdf_b = sample_ward(alpha, n, wo, u1, u2)
+        ok = weight_b > 0
+        kb = self._texel(wi_b[ok])
+        pdf_l_of_b = self._texel_p[kb] / self._texel_sr[kb]
+        pb = pdf_b[ok]
+        out = np.zeros((N, 3))
+        contrib = (weight_b[ok] * pb / (count_b * pb + count_l * pdf_l_of_b))[:, None] * self._flat[kb]
+        np.add.at(out, np.nonzero(ok)[0], contrib)
+        # light samples
+        ul = (grid[None, :] + j[:, 2:3] / half) % 1.0
+        wi_l, kl = self._sample_texels(ul, rng.random((N, half)), rng.random((N, half)))
+        n_, wo_ = np.broadcast_to(n[:, None], wi_l.shape), np.broadcast_to(wo[:, None], wi_l.shape)
+        a_ = np.broadcast_to(alpha[:, None], wi_l.shape[:2])
+        ci = (n_ * wi_l).sum(-1)
+        f = ward(a_, n_, wi_l, wo_)
+        pdf_l = self._texel_p[kl] / self._texel_sr[kl]
+        h = normalize(wi_l + wo_)
+        ch = np.clip((n_ * h).sum(-1), 1e-9, 1.0)
+        oh = np.clip((wo_ * h).sum(-1), 1e-9, None)
+        pdf_b_of_l = np.exp(-(1 - ch * ch) / (ch * ch) / a_ ** 2) / (np.pi * a_ ** 2 * ch ** 3) / (4 * oh)
+        wl = np.where(ci > 0, f * ci / (count_b * pdf_b_of_l + count_l * pdf_l), 0.0)
+        out += (wl[..., None] * self._flat[kl]).sum(1)
+        return out
