@@ -1,0 +1,171 @@
+"""The fast integrator: a diffuse table over normals and filtered importance sampling for S.
+
+D: the table of :mod:`.diffuse_table`.
+
+S: filtered importance sampling of the Ward lobe. N fixed half vectors per alpha,
+h_k at tan(theta_h) = alpha sqrt(-ln u_k), phi_k = 2 pi v_k (a stratified lattice),
+are placed in the frame of (n, plane of wo) and reflected about h_k to w_k. With the
+Ward sampling density the estimator's weight is smooth,
+
+    S ~= 1/N sum_k Lbar(w_k) sqrt(cos_i / cos_o) (wo . h_k) cos^3(theta_h,k),
+
+and each radiance Lbar is read from a box-filtered mip pyramid of the environment
+(2 x 128^2 down to 2 x 4^2, one copy for all clusters) at the level whose texel matches
+the sample's share 1 / (N pdf(w_k)) of the lobe, blending two levels. Split-sum
+prefiltering was tried first and missed the target badly at grazing views (the lobe
+is anisotropic and clipped by the surface's horizon there); see docs/appearance.md.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..sphere_map import hemi_texel_solid_angles
+from .environment import EnvTexels, env_texels
+from .diffuse_table import diffuse_table, read_diffuse
+from .exact import specular_sum
+from .sphere_lookup import bilinear_flat, pad_squares, tangent_frames
+
+N_RINGS = 4
+N_PER_RING = 8
+N_COS = 64
+MIN_RES = 4
+LEVEL_BIAS = -0.5
+
+
+def lobe_samples(alpha: float, rings: int = N_RINGS, per_ring: int = N_PER_RING) -> np.ndarray:
+    """Half vectors (rings * per_ring, 3) in the local frame, x along the plane of incidence.
+
+    Rings at the mid-quantiles u_j of the Ward half-angle density (tan = alpha sqrt(-ln u)),
+    azimuths evenly spaced and closed under phi -> -phi, alternate rings offset by half a
+    step: the set is symmetric about the plane of incidence, like the lobe, and its
+    centroid is exact, which a sequence such as the golden-ratio one is not.
+    """
+    j, a = np.meshgrid(np.arange(rings), np.arange(per_ring), indexing="ij")
+    u = (j + 0.5) / rings
+    th = np.arctan(alpha * np.sqrt(-np.log(u)))
+    ph = 2 * np.pi * (a + 0.5 * (j % 2)) / per_ring
+    h = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1)
+    return h.reshape(-1, 3).astype(np.float32)
+
+
+def env_pyramid(env_squares: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Solid-angle-weighted 2x2 box mips of (2, R, R, 3) down to MIN_RES, padded and flattened.
+
+    Returns flat (P, 3), res (L,) int32 and offset (L,) int32 of each level in ``flat``.
+    """
+    level = np.asarray(env_squares, np.float64)
+    parts, res, off, at = [], [], [], 0
+    while True:
+        r = level.shape[1]
+        p = pad_squares(level).reshape(-1, 3)
+        parts.append(p)
+        res.append(r)
+        off.append(at)
+        at += p.shape[0]
+        if r <= MIN_RES or r % 2:
+            break
+        dw = hemi_texel_solid_angles(r)[None, :, :, None]
+        num = (level * dw).reshape(2, r // 2, 2, r // 2, 2, 3).sum((2, 4))
+        den = dw.reshape(1, r // 2, 2, r // 2, 2, 1).sum((2, 4))
+        level = num / den
+    return (np.concatenate(parts).astype(np.float32), np.asarray(res, np.int32),
+            np.asarray(off, np.int32))
+
+
+def lobe_albedo(alpha: float, env: EnvTexels) -> np.ndarray:
+    """Directional albedo (N_COS,) of the Ward lobe, int f cos dw, at cos_o = linspace(0, 1, N_COS).
+
+    Computed with the exact integrator over ``env``'s texels under a white probe, so it
+    matches the reference's own quadrature.
+    """
+    co = np.maximum(np.linspace(0.0, 1.0, N_COS), 1e-3)
+    wo = np.stack([np.sqrt(1 - co * co), np.zeros_like(co), co], -1).astype(np.float32)
+    nz = np.tile(np.float32([0, 0, 1]), (N_COS, 1))
+    out = specular_sum(env.dirs, env.d_omega[:, None], nz, wo, jnp.full(N_COS, alpha, jnp.float32))
+    return np.asarray(out[:, 0])
+
+
+def _interp(table: jnp.ndarray, co: jnp.ndarray) -> jnp.ndarray:
+    """Linear read of per-query rows table (M, N_COS) over cos_o in [0, 1] at co (M,)."""
+    x = jnp.clip(co, 0.0, 1.0) * (N_COS - 1)
+    i0 = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, N_COS - 2)
+    f = x - i0
+    a = jnp.take_along_axis(table, i0[:, None], 1)[:, 0]
+    b = jnp.take_along_axis(table, i0[:, None] + 1, 1)[:, 0]
+    return a + (b - a) * f
+
+
+@jax.jit
+def _specular(flat, res, off, samples, alphas, albedo, n, wo, cluster):
+    m = n.shape[0]
+    co = (n * wo).sum(-1)
+    # Frame (e1, e2, n) with e1 along wo's tangential part: the lattice then turns with
+    # the plane of incidence, so S is smooth in wo. Straight-on views fall back to any tangent.
+    tw = wo - co[:, None] * n
+    tl = jnp.linalg.norm(tw, axis=-1, keepdims=True)
+    e1 = jnp.where(tl > 1e-4, tw / jnp.maximum(tl, 1e-9), tangent_frames(n)[..., 0])
+    e2 = jnp.cross(n, e1)
+    hl = samples[cluster]                                   # (M, N, 3)
+    h = hl[..., 0:1] * e1[:, None] + hl[..., 1:2] * e2[:, None] + hl[..., 2:3] * n[:, None]
+    oh = (h * wo[:, None]).sum(-1)                          # (M, N)
+    w = 2.0 * oh[..., None] * h - wo[:, None]
+    ch = hl[..., 2]
+    ci = 2.0 * oh * ch - co[:, None]
+    a = alphas[cluster][:, None]
+    tan2 = (1.0 - ch * ch) / (ch * ch)
+    pdf_h = jnp.exp(-tan2 / (a * a)) / (jnp.pi * a * a * ch ** 3)
+    pdf_w = pdf_h / jnp.maximum(4.0 * oh, 1e-6)
+    omega0 = 4.0 * jnp.pi / (2.0 * res[0].astype(jnp.float32) ** 2)
+    lev = jnp.clip(0.5 * jnp.log2(1.0 / (samples.shape[1] * pdf_w * omega0)) + LEVEL_BIAS,
+                   0.0, res.shape[0] - 1.0)
+    l0 = jnp.minimum(jnp.floor(lev).astype(jnp.int32), res.shape[0] - 2)
+    fl = (lev - l0)[..., None]
+    L = (bilinear_flat(flat, res[l0], off[l0], w) * (1 - fl)
+         + bilinear_flat(flat, res[l0 + 1], off[l0 + 1], w) * fl)
+    wt = jnp.where((ci > 0) & (oh > 0), jnp.sqrt(jnp.maximum(ci, 0.0) / jnp.maximum(co, 1e-6)[:, None])
+                   * oh * ch ** 3, 0.0)
+    # Self-normalised: the samples only average the radiance over the lobe; its exact
+    # energy comes from the albedo table, so a uniform environment is reproduced exactly.
+    s = (L * wt[..., None]).sum(1) / jnp.maximum(wt.sum(1), 1e-12)[:, None]
+    return jnp.where((co > 0)[:, None], s * _interp(albedo[cluster], co)[:, None], 0.0)
+
+
+@dataclass(frozen=True)
+class FastIntegrator:
+    d_table: jnp.ndarray    # padded D over normals, see diffuse_table
+    flat: jnp.ndarray       # (P, 3) env mip pyramid, padded levels end to end
+    res: jnp.ndarray        # (L,) level resolutions
+    off: jnp.ndarray        # (L,) level offsets into flat
+    samples: jnp.ndarray    # (K, N, 3) local half vectors per cluster
+    alphas: jnp.ndarray     # (K,)
+    albedo: jnp.ndarray     # (K, N_COS) directional albedo of the lobe over cos_o in [0, 1]
+    name: str = "fast"
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.d_table.nbytes + self.flat.nbytes + self.samples.nbytes)
+
+    def diffuse(self, n: jnp.ndarray) -> jnp.ndarray:
+        """D(n) for unit normals (M, 3) -> (M, 3)."""
+        return read_diffuse(self.d_table, jnp.asarray(n, jnp.float32))
+
+    def specular(self, n: jnp.ndarray, wo: jnp.ndarray, cluster: jnp.ndarray) -> jnp.ndarray:
+        """S(n, wo; alpha[cluster]) for (M, 3), (M, 3), (M,) int -> (M, 3); 0 where n.wo <= 0."""
+        return _specular(self.flat, self.res, self.off, self.samples, self.alphas, self.albedo,
+                         jnp.asarray(n, jnp.float32), jnp.asarray(wo, jnp.float32),
+                         jnp.asarray(cluster, jnp.int32))
+
+
+
+def make_fast(env_squares: np.ndarray, alphas: np.ndarray) -> FastIntegrator:
+    env = env_texels(env_squares)
+    flat, res, off = env_pyramid(env_squares)
+    a = np.asarray(alphas, np.float32)
+    return FastIntegrator(diffuse_table(env), jnp.asarray(flat),
+                          jnp.asarray(res), jnp.asarray(off),
+                          jnp.asarray(np.stack([lobe_samples(float(x)) for x in a])), jnp.asarray(a),
+                          jnp.asarray(np.stack([lobe_albedo(float(x), env) for x in a])))
