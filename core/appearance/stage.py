@@ -1,0 +1,229 @@
+"""The albedo stage (paper §5.3): rho_d per point, then rho_s per cluster, from RGB frames.
+
+Pass 1 registers every calibrated RGB pixel of the "albedo" phase to its sample point
+and feeds L / D into the point's histograms (:mod:`.rho_d`); rho_d is their 10th
+percentile. Pass 2 goes over the frames again with rho_d fixed and accumulates the
+least-squares sums of eq. 8 per cluster (:mod:`.rho_s`). Option ``refine`` (default 0)
+adds that many alternations: rho_d again from (L - S rho_s) / D, then rho_s again.
+
+Per frame in pass 2 at most ``rho_s_samples`` (default 4096) visible points, drawn at
+random with the frame index as seed, are evaluated, so the integrator's cost per frame
+is fixed; eq. 8's sums stay unbiased. D is evaluated once per point.
+
+Options (``Settings.options["albedo"]``): rho_s_samples, refine, min_cos (grazing
+samples rejected, default 0.3), checkpoint_every (frames, default 20).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Generator
+
+import numpy as np
+
+from ..calib.depth import depth_to_metres, intrinsics
+from ..geometry.registration import project_visible
+from ..kinect.decode import demosaic_grbg
+from ..session import Progress, StageContext
+from ..shading.integrator import make_integrator
+from .rho_d import RhoDHistogram
+from .rho_s import RhoSSums
+from .white_reference import SATURATED, white_reference
+
+STAGE = "albedo"
+
+
+@dataclass
+class AlbedoResult:
+    rho_d: np.ndarray          # (N, 3) float32, 0 where unseen
+    seen_count: np.ndarray     # (N,) int32 frames that gave the point a sample
+    rho_s: np.ndarray          # (K, 3) float32
+    rho_s_count: np.ndarray    # (K,) int64 samples in eq. 8
+    rho_s_rms: np.ndarray      # (K,) float32 residual of eq. 7
+    n_clamped: np.ndarray      # (K,) int32 channels clamped to the physical range
+    integrator: str
+    n_saturated: int = 0       # samples dropped as saturated
+    n_no_reference: int = 0    # samples dropped, frame without marker reference
+    n_frames: int = 0
+
+
+def _pairs(ctx: StageContext, start: int):
+    """(depth frame, rgb frame) taken together in the albedo phase, from frame index ``start``."""
+    depth = None
+    for fr in ctx.source.frames(STAGE, ("depth", "rgb"), start):
+        if fr.stream == "depth":
+            depth = fr
+        elif depth is not None and abs(depth.t - fr.t) < 1e-6:
+            yield depth, fr
+            depth = None
+
+
+def _linear_rgb(fr, meta: dict) -> np.ndarray:
+    rgb = demosaic_grbg(fr.data) if fr.data.ndim == 2 else fr.data
+    x = rgb.astype(np.float32) / 255.0
+    if meta["rgb"].get("transfer", "linear") == "srgb":
+        x = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+    return x
+
+
+class _Frames:
+    """Everything needed to turn one frame pair into registered samples."""
+
+    def __init__(self, ctx: StageContext, geo, min_cos: float):
+        meta = ctx.source.meta
+        self.meta = meta
+        self.K_rgb, self.K_depth = intrinsics(meta["rgb"]), intrinsics(meta["depth"])
+        self.T_depth_rgb = np.asarray(meta["rgb"]["T_depth_rgb"], np.float64)
+        self.T_rgb_depth = np.linalg.inv(self.T_depth_rgb)
+        self.shape = (int(meta["rgb"]["height"]), int(meta["rgb"]["width"]))
+        self.pose = {int(i): T for i, T in zip(geo.frame_ids, geo.T_board_depth)}
+        self.P = np.asarray(geo.points_board, np.float32)
+        self.N = np.asarray(geo.normals_board, np.float32)
+        self.min_cos = min_cos
+
+    def samples(self, depth_fr, rgb_fr):
+        """-> (idx (M,), L (M, 3) calibrated, wo (M, 3), counts dict) or None when the pose is unknown."""
+        T_bd = self.pose.get(int(depth_fr.i))
+        if T_bd is None:
+            return None
+        T_br = T_bd @ self.T_depth_rgb
+        rgb = _linear_rgb(rgb_fr, self.meta)
+        depth_m = depth_to_metres(depth_fr.data, self.meta["depth"])
+        idx, pix = project_visible(self.P, self.N, T_br, self.K_rgb, self.shape, depth_m=depth_m,
+                                   K_depth=self.K_depth, T_cam_depth=self.T_rgb_depth, min_cos=self.min_cos)
+        L = rgb[pix[:, 1], pix[:, 0]]
+        white = white_reference(rgb, T_br, self.K_rgb, self.meta["markers"])
+        if white is None:
+            return idx[:0], L[:0], L[:0], {"no_reference": len(idx), "saturated": 0}
+        sat = L.max(1) >= SATURATED
+        idx, L = idx[~sat], L[~sat] / white
+        wo = T_br[:3, 3].astype(np.float32) - self.P[idx]
+        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+        return idx, L, wo, {"no_reference": 0, "saturated": int(sat.sum())}
+
+
+def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | None]:
+    geo = ctx.results.get("geometry")
+    refl = ctx.results.get("reflectance")
+    env = ctx.results.get("environment")
+    if env is None or geo is None or refl is None:
+        ctx.warn("albedo: needs the environment, geometry and reflectance results; run those stages first")
+        yield Progress(STAGE, 1.0, "skipped: no environment lighting captured")
+        return None
+    if not any(p.get("name") == STAGE for p in ctx.source.meta.get("phases", [])):
+        ctx.warn("albedo: the recording has no 'albedo' phase; nothing to do")
+        yield Progress(STAGE, 1.0, "skipped: no albedo phase in the recording")
+        return None
+    opt = lambda k, d: ctx.settings.option(STAGE, k, d)  # noqa: E731
+    budget = int(opt("rho_s_samples", 4096))
+    refine = int(opt("refine", 0))
+    every = int(opt("checkpoint_every", 20))
+    labels = np.asarray(refl.labels, np.int32)
+    alpha = np.asarray(refl.alpha, np.float32)
+    n_pts = len(labels)
+    if len(geo.points_board) != n_pts:
+        raise ValueError(f"albedo: reflectance labels ({n_pts}) and geometry points "
+                         f"({len(geo.points_board)}) disagree")
+    integ = make_integrator(ctx.settings.integrator, np.asarray(env.env_squares), alpha)
+    frames = _Frames(ctx, geo, float(opt("min_cos", 0.3)))
+    D = np.asarray(integ.diffuse(frames.N), np.float32)
+    n_total = sum(1 for fr in ctx.source.frames(STAGE, ("rgb",)))
+    passes = ["rho_d", "rho_s"] + ["rho_d", "rho_s"] * refine
+
+    ck = ctx.checkpoint or {}
+    state = {"pass": int(ck.get("pass", 0)), "next_frame": int(ck.get("next_frame", 0)),
+             "n_saturated": int(ck.get("n_saturated", 0)), "n_no_reference": int(ck.get("n_no_reference", 0)),
+             "n_frames": int(ck.get("n_frames", 0)), "done_in_pass": int(ck.get("done_in_pass", 0))}
+    hist = RhoDHistogram(ck["counts"], ck["seen"]) if "counts" in ck else RhoDHistogram.empty(n_pts)
+    sums = (RhoSSums(ck["sy"], ck["ss"], ck["yy"], ck["count"]) if "sy" in ck
+            else RhoSSums.empty(len(alpha)))
+    rho_d = ck.get("rho_d", np.zeros((n_pts, 3), np.float32))
+    seen = ck.get("seen_mask", np.zeros(n_pts, bool)).astype(bool)
+    rho_s = ck.get("rho_s", np.zeros((len(alpha), 3), np.float32))
+
+    def save():
+        # Copies: the running arrays keep changing in place after the checkpoint is taken.
+        arrays = {"counts": hist.counts, "seen": hist.seen, "sy": sums.sy, "ss": sums.ss, "yy": sums.yy,
+                  "count": sums.count, "rho_d": rho_d, "seen_mask": seen, "rho_s": rho_s}
+        ctx.save_checkpoint({**state, **{k: np.array(v) for k, v in arrays.items()}})
+
+    while state["pass"] < len(passes):
+        kind = passes[state["pass"]]
+        with_spec = kind == "rho_d" and state["pass"] > 0
+        if state["done_in_pass"] == 0 and state["pass"] > 0:
+            if kind == "rho_d":
+                hist = RhoDHistogram.empty(n_pts)
+            else:
+                sums = RhoSSums.empty(len(alpha))
+        for depth_fr, rgb_fr in _pairs(ctx, state["next_frame"]):
+            got = frames.samples(depth_fr, rgb_fr)
+            if got is not None:
+                idx, L, wo, counts = got
+                if state["pass"] == 0:
+                    state["n_saturated"] += counts["saturated"]
+                    state["n_no_reference"] += counts["no_reference"]
+                    state["n_frames"] += 1
+                if kind == "rho_d":
+                    y = L
+                    if with_spec:
+                        y = L - rho_s[labels[idx]] * _specular(integ, frames.N[idx], wo, labels[idx], budget)
+                    hist.add(idx, np.maximum(y, 0.0) / np.maximum(D[idx], 1e-8))
+                else:
+                    keep = np.flatnonzero(seen[idx])
+                    keep = keep[np.random.default_rng(int(rgb_fr.i)).permutation(len(keep))[:budget]]
+                    i = idx[keep]
+                    S = _specular(integ, frames.N[i], wo[keep], labels[i], budget)
+                    sums.add(labels[i], S, L[keep] - D[i] * rho_d[i])
+            state["next_frame"] = int(rgb_fr.i) + 1
+            state["done_in_pass"] += 1
+            frac = (state["pass"] + state["done_in_pass"] / max(n_total, 1)) / len(passes)
+            preview = {}
+            if state["done_in_pass"] % 10 == 0:
+                if kind == "rho_d":
+                    r, _ = hist.percentile()
+                    preview = {"rho_d": r, "colour": np.clip(r * D, 0, None).astype(np.float32)}
+                else:
+                    rs, _, _ = sums.solve()
+                    preview = {"rho_d": rho_d, "rho_s": rs,
+                               "colour": (rho_d * D + rs[labels] * D).astype(np.float32)}
+            if state["done_in_pass"] % every == 0:
+                save()
+            yield Progress(STAGE, min(frac, 1.0), f"{kind} pass {state['pass'] + 1}/{len(passes)}: "
+                           f"frame {state['done_in_pass']}/{n_total}", preview)
+        if kind == "rho_d":
+            rho_d, seen = hist.percentile()
+        else:
+            rho_s, _, _ = sums.solve()
+        state["pass"] += 1
+        state["next_frame"] = 0
+        state["done_in_pass"] = 0
+        save()
+
+    rho_s, rms, clamped = sums.solve()
+    if state["n_frames"] == 0:
+        ctx.warn("albedo: no RGB frame had a tracked pose; rho_d and rho_s are empty")
+    unseen = int((~seen).sum())
+    if unseen:
+        ctx.warn(f"albedo: {unseen} of {n_pts} points were never seen in RGB; finalize fills them")
+    if state["n_no_reference"]:
+        ctx.warn(f"albedo: {state['n_no_reference']} samples dropped: their frame showed no white marker")
+    if clamped.any():
+        ctx.warn(f"albedo: rho_s clamped to [0, 1] in {int(clamped.sum())} cluster channel(s)")
+    return AlbedoResult(rho_d.astype(np.float32), np.where(seen, hist.seen, 0).astype(np.int32), rho_s,
+                        sums.count.copy(), rms, clamped, integ.name, state["n_saturated"],
+                        state["n_no_reference"], state["n_frames"])
+
+
+def _specular(integ, n: np.ndarray, wo: np.ndarray, cluster: np.ndarray, cap: int) -> np.ndarray:
+    """S for M samples, evaluated in fixed-size blocks of ``cap`` (one compiled shape)."""
+    m = len(n)
+    out = np.empty((m, 3), np.float32)
+    for a in range(0, m, cap):
+        b = min(a + cap, m)
+        pad = cap - (b - a)
+        nn = np.pad(n[a:b], ((0, pad), (0, 0)), constant_values=0.0)
+        nn[b - a:, 2] = 1.0
+        ww = np.pad(wo[a:b], ((0, pad), (0, 0)), constant_values=0.0)
+        ww[b - a:, 2] = 1.0
+        cc = np.pad(cluster[a:b], (0, pad))
+        out[a:b] = np.asarray(integ.specular(nn, ww, cc))[:b - a]
+    return out

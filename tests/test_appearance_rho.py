@@ -1,0 +1,59 @@
+"""Known answers for the rho_d histograms and the rho_s running least squares."""
+import numpy as np
+import pytest
+
+from appfusion.core.appearance.rho_d import N_BINS, RhoDHistogram, ratio_bin
+from appfusion.core.appearance.rho_s import RhoSSums
+
+
+def test_percentile_of_known_samples():
+    h = RhoDHistogram.empty(3)
+    ratios = np.linspace(0.1, 1.0, 91)  # 10th percentile = 0.19
+    for r in ratios:
+        h.add(np.array([0, 2]), np.full((2, 3), r))
+    rho, seen = h.percentile()
+    assert seen.tolist() == [True, False, True]
+    assert np.allclose(rho[[0, 2]], 0.19, rtol=0.03)
+    assert np.all(rho[1] == 0) and np.all(np.isfinite(rho))
+    assert h.seen.tolist() == [91, 0, 91]
+    assert h.counts.nbytes == 3 * 3 * N_BINS * 2
+
+
+def test_percentile_ignores_a_few_highlights_and_outliers():
+    h = RhoDHistogram.empty(1)
+    rng = np.random.default_rng(0)
+    r = np.concatenate([0.4 + 0.01 * rng.standard_normal(60), [0.0, 50.0, 3.0]])
+    for x in r:
+        h.add(np.array([0]), np.full((1, 3), x))
+    rho, _ = h.percentile()
+    assert abs(rho[0, 0] - np.quantile(r, 0.1)) < 0.02
+
+
+def test_bins_cover_range_and_reject_duplicates():
+    assert ratio_bin(np.array([0.0, 1e-9, 1.0, 100.0])).tolist() == [0, 0, ratio_bin(np.array(1.0)), N_BINS - 1]
+    with pytest.raises(ValueError, match="unique"):
+        RhoDHistogram.empty(2).add(np.array([1, 1]), np.ones((2, 3)))
+
+
+def test_counts_saturate_instead_of_wrapping():
+    h = RhoDHistogram.empty(1)
+    h.counts[0, :, 10] = np.iinfo(np.uint16).max
+    h.add(np.array([0]), np.full((1, 3), np.exp2(-8 + 10.5 * 9 / N_BINS)))
+    assert np.all(h.counts[0, :, 10] == np.iinfo(np.uint16).max)
+
+
+def test_rho_s_recovers_known_value_residual_and_clamps():
+    rng = np.random.default_rng(1)
+    s = RhoSSums.empty(3)
+    for _ in range(5):
+        cl = rng.integers(0, 2, 1000)
+        S = rng.uniform(0.1, 2.0, (1000, 3))
+        truth = np.where(cl[:, None] == 0, 0.3, 0.12)
+        y = S * truth + 0.01 * rng.standard_normal((1000, 3))
+        s.add(cl, S, y)
+    s.add(np.array([2, 2]), np.ones((2, 3)), -np.ones((2, 3)))  # an impossible cluster
+    rho, rms, clamped = s.solve()
+    assert np.allclose(rho[0], 0.3, atol=2e-3) and np.allclose(rho[1], 0.12, atol=2e-3)
+    assert np.allclose(rms[:2], 0.01, rtol=0.1)
+    assert np.all(rho[2] == 0) and clamped.tolist() == [0, 0, 3]
+    assert s.count.tolist()[2] == 2

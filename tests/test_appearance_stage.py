@@ -1,0 +1,103 @@
+"""The albedo stage on a synthetic flat scene with a known answer, and its resume."""
+import types
+
+import numpy as np
+import pytest
+
+from appfusion.core.appearance.stage import AlbedoResult, run_albedo
+from appfusion.core.frames import Frame
+from appfusion.core.recording.writer import default_meta
+from appfusion.core.session import Settings, StageContext
+
+N_SHOTS = 6
+
+
+class FlatScene:
+    """A camera 0.6 m above the board looking down; every RGB pixel reads 0.4 (the markers
+    too), so calibrated L = 1 and, under a uniform environment of radiance 2, rho_d = 0.5.
+    A 40 x 40 pixel block is saturated."""
+
+    def __init__(self):
+        self.meta = default_meta(depth_encoding="depth-mm", rgb_encoding="rgb",
+                                 phases=[{"name": "geometry"}, {"name": "albedo"}])
+        self.poses = {}
+        for k in range(N_SHOTS):
+            T = np.eye(4)
+            T[:3, :3] = [[1, 0, 0], [0, -1, 0], [0, 0, -1]]
+            T[:3, 3] = [0.004 * k, 0.0, 0.6]
+            self.poses[2 * k] = T
+
+    def frames(self, phase=None, streams=None, start=0):
+        for k in range(N_SHOTS):
+            for j, s in enumerate(("depth", "rgb")):
+                i = 2 * k + j
+                if i < start or (streams and s not in streams) or phase not in (None, "albedo"):
+                    continue
+                if s == "depth":
+                    data = np.full((480, 640), 600, np.uint16)
+                else:
+                    data = np.full((480, 640, 3), 102, np.uint8)
+                    data[200:240, 300:340] = 255
+                yield Frame(i, k / 30.0, "albedo", s, data)
+
+
+def _ctx(integrator="fast", checkpoint=None):
+    g = np.linspace(-0.05, 0.05, 20)
+    x, y = np.meshgrid(g, g)
+    pts = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1).astype(np.float32)
+    pts = np.concatenate([pts, [[0.0, 0.0, -0.3]]]).astype(np.float32)  # hidden below the board
+    nrm = np.tile(np.float32([0, 0, 1]), (len(pts), 1))
+    src = FlatScene()
+    geo = types.SimpleNamespace(points_board=pts, normals_board=nrm, frame_ids=np.array(sorted(src.poses)),
+                                T_board_depth=np.stack([src.poses[i] for i in sorted(src.poses)]))
+    refl = types.SimpleNamespace(labels=np.zeros(len(pts), np.int32), alpha=np.float32([0.2]))
+    env = types.SimpleNamespace(env_squares=np.full((2, 32, 32, 3), 2.0, np.float32))
+    st = Settings(n_points=1000, integrator=integrator, options={"albedo": {"checkpoint_every": 2}})
+    return StageContext("albedo", src, st, {"geometry": geo, "reflectance": refl, "environment": env},
+                        checkpoint=checkpoint)
+
+
+def _run(gen, stop_after=None):
+    n = 0
+    try:
+        while True:
+            p = next(gen)
+            n += 1
+            if stop_after is not None and n >= stop_after:
+                return None, p
+    except StopIteration as e:
+        return e.value, None
+
+
+@pytest.mark.parametrize("integrator", ["fast", "exact"])
+def test_flat_scene_known_albedo(integrator):
+    ctx = _ctx(integrator)
+    res, _ = _run(run_albedo(ctx))
+    assert isinstance(res, AlbedoResult) and res.integrator == integrator
+    seen = res.seen_count > 0
+    assert 0.8 < seen[:-1].mean() < 1.0 and not seen[-1]  # the saturated block hides some
+    assert np.allclose(res.rho_d[seen], 0.5, rtol=0.03)
+    assert np.all(res.rho_d[~seen] == 0) and np.all(np.isfinite(res.rho_d))
+    assert res.n_saturated > 0 and res.n_no_reference == 0 and res.n_frames == N_SHOTS
+    # Everything is diffuse here: L - D rho_d ~ 0 leaves rho_s ~ 0.
+    assert np.all(res.rho_s < 0.05) and res.rho_s_count[0] > 0
+    assert any("never seen" in w for w in ctx.warnings)
+
+
+def test_resume_from_checkpoint_gives_the_same_result():
+    full, _ = _run(run_albedo(_ctx()))
+    ctx = _ctx()
+    _, last = _run(run_albedo(ctx), stop_after=N_SHOTS + 3)  # inside the rho_s pass
+    assert last.preview == {} or "colour" in last.preview
+    ck = {k: (np.array(v) if isinstance(v, np.ndarray) else v) for k, v in ctx.checkpoint.items()}
+    assert ck["pass"] == 1
+    resumed, _ = _run(run_albedo(_ctx(checkpoint=ck)))
+    assert np.allclose(resumed.rho_d, full.rho_d) and np.allclose(resumed.rho_s, full.rho_s, atol=1e-6)
+    assert resumed.rho_s_count.tolist() == full.rho_s_count.tolist()
+
+
+def test_missing_environment_is_reported():
+    ctx = _ctx()
+    del ctx.results["environment"]
+    res, _ = _run(run_albedo(ctx))
+    assert res is None and "environment" in ctx.warnings[0]
