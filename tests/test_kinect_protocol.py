@@ -120,3 +120,35 @@ def test_emulator_reports_a_stream_started_in_an_unset_mode(emu):
     p = proto_for(emu)
     p.write_register(0x06, 2)            # depth on without format/resolution/rate
     assert emu.errors and "0x06" in emu.errors[0] and emu._streaming[0x82] is None
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+from appfusion.core.kinect.packets import parse_header  # noqa: E402
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=600), st.integers(0, 0xFFFF), st.integers(0, 0xFFFF))
+def test_fuzz_reply_and_header_parsers(data, cmd, tag):
+    status, out = parse_reply(data, cmd, tag)
+    assert status in ("ok", "stale", "bad")
+    if status == "ok":
+        assert data[:2] == b"RB" and len(out) % 2 == 0
+    h = parse_header(data)
+    assert h is None or (h.kind in (1, 2, 5) and 0 <= h.seq < 256)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.binary(max_size=40), max_size=6))
+def test_fuzz_random_replies_end_in_typed_errors(replies):
+    class Noisy:
+        name = "noisy camera"
+
+        def control(self, bm, req, value, index, data, timeout_ms=500):
+            return len(data) if bm == 0x40 else (replies.pop(0) if replies else b"")
+
+    p = CameraProtocol(Noisy(), attempts=2, reply_timeout_s=0.005)
+    try:
+        p.read_register(0x05)
+    except (BadReply, ReplyTimeout) as e:
+        assert "read register 0x05" in str(e)

@@ -119,3 +119,26 @@ def test_disconnect_mid_stream_leaves_valid_recording(tmp_path):
     # depth and IR of a slot share t, as paired_depth_ir needs
     from appfusion.core.frames import paired_depth_ir
     assert len(list(paired_depth_ir(iter(rec.frames())))) >= 19
+
+
+def test_stall_loses_only_the_frames_sent_meanwhile():
+    n = 40
+    emu = EmulatedKinect({"depth": feed("depth", n)})
+    dev = KinectDevice(emu.transport(), "1414", source="emulator")
+    got = []
+
+    def on_frame(f):
+        got.append(f)
+        if len(got) == 10:
+            emu.stall(0.2)          # ~6 frames the host never sees
+
+    dev.start(("depth",), on_frame)
+    assert emu.exhausted["depth"].wait(30)
+    dev.stop()
+    emu.close()
+    sent = emu.sent["depth"]
+    assert len(sent) == n - 6 and len(got) == len(sent)
+    for f, s in zip(got, sent):
+        assert f.device_ts == s.device_ts and not f.damaged and f.data == content("depth", s.index)
+    jumps = np.diff([f.device_ts for f in got]) // TICKS_PER_FRAME
+    assert sorted(set(jumps.tolist())) == [1, 7]

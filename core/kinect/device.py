@@ -5,7 +5,7 @@ import threading
 from typing import Callable
 
 from .assembler import AssembledFrame, FrameAssembler
-from .errors import DeviceGone, KinectError, MotorUnavailable, StreamError
+from .errors import DeviceGone, KinectError, MotorUnavailable
 from .models import MODELS, KinectModel
 from .modes import EP_DEPTH, EP_VIDEO, MODES, StreamMode
 from .motor import Motor1414, MotorAudio
@@ -32,6 +32,7 @@ class KinectDevice:
         self._on_frame: Callable[[AssembledFrame], None] | None = None
         self.on_error: Callable[[Exception], None] | None = None
         self.error: Exception | None = None
+        self.final_stats: dict[str, dict] = {}    # assembler counters of streams that ended
         self._lock = threading.Lock()
 
     # -- opening ------------------------------------------------------------------------
@@ -163,6 +164,7 @@ class KinectDevice:
             asm = self.assemblers.pop(ep, None)
             if asm is not None:
                 asm.flush()
+                self.final_stats[asm.mode.stream] = vars(asm.stats).copy()
             self.modes.pop(ep, None)
 
     def close(self) -> None:
@@ -171,8 +173,8 @@ class KinectDevice:
         if self.motor is not None:
             self.motor.t.close()
 
-    def stats(self) -> dict:
-        return {m.stream: vars(self.assemblers[ep].stats).copy() for ep, m in self.modes.items()}
-
-
-__all__ = ["KinectDevice", "StreamError"]
+    def stats(self) -> dict[str, dict]:
+        """Assembler counters per stream (running streams, else their final values)."""
+        out = dict(self.final_stats)
+        out.update({asm.mode.stream: vars(asm.stats).copy() for asm in self.assemblers.values()})
+        return out

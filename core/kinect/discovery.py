@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Iterable
 
-from .errors import NoKinectFound, UnknownModelError
+from .errors import NoKinectFound
 from .ids import AUDIO_PIDS, CAMERA_PIDS, PID_KINECT_V2, PID_MOTOR, VID_MICROSOFT
 from .models import KinectModel, identify_model
 
@@ -86,6 +86,3 @@ def audio_firmware_running(audio) -> bool:
     except Exception:
         return False
 
-
-__all__ = ["KinectUnit", "group_devices", "find_kinects", "find_kinect", "find_sibling",
-           "audio_firmware_running", "UnknownModelError"]

@@ -392,6 +392,18 @@ class EmulatedKinect:
                 with self._cv:
                     self._next_slot[ep] = int((time.monotonic() - self._t0) * 30 * self.speed)
                 continue
+            with self._cv:
+                skip = self._stall_skip[ep]
+                self._stall_skip[ep] = 0
+                stall_left = self._stall_until - time.monotonic()
+            if skip:
+                # the device keeps sending while the host is away: those frames are lost
+                for _ in range(skip):
+                    self._next_frame(mode.stream)
+                self._seq[ep] = (self._seq[ep] + skip * mode.packets_per_frame) & 0xFF
+                slot += skip
+                if stall_left > 0:
+                    time.sleep(stall_left)
             data = self._next_frame(mode.stream)
             if data is None:
                 with self._cv:
@@ -414,15 +426,6 @@ class EmulatedKinect:
         ts = (slot * TICKS_PER_FRAME + 0x1000) & 0xFFFFFFFF
         rec = SentFrame(mode.stream, slot, self._feed_index[mode.stream] - 1, ts)
         n, P = mode.packets_per_frame, mode.payload_bytes
-        with self._cv:
-            skip = self._stall_skip[ep]
-            self._stall_skip[ep] = 0
-            stall_left = self._stall_until - time.monotonic()
-        if skip:
-            # the frames sent during a stall never reach the host
-            self._seq[ep] = (self._seq[ep] + skip * n) & 0xFF
-            if stall_left > 0:
-                time.sleep(stall_left)
         unplug_at = None
         if f.disconnect_after_frames is not None and self._frames_sent >= f.disconnect_after_frames:
             unplug_at = n // 2

@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 from typing import Sequence
 
-from .errors import BadReply, CommandError, RegisterError, ReplyTimeout, TransportTimeout
+from .errors import BadReply, RegisterError, ReplyTimeout, TransportTimeout
 
 REQUEST_MAGIC = b"GM"
 REPLY_MAGIC = b"RB"
@@ -149,5 +149,3 @@ class CameraProtocol:
         return self.command(CMD_ALGORITHM_PARAMS, [param, 0, resolution, fps, 0],
                             f"ALGORITHM_PARAMS 0x{param:02x}")
 
-
-__all__ = ["CameraProtocol", "CommandError", "build_request", "parse_reply", "REQUEST_MAGIC", "REPLY_MAGIC"]
