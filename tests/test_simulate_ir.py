@@ -99,7 +99,8 @@ def test_pattern_is_fixed_in_the_emitter_frame():
     """Moving the camera sideways shifts the speckle on the wall with it."""
     m = IRModel(read_sigma=0.0, shot_factor=0.0)
     r = renderer(ir_model=m)
-    T1 = look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3), up=(0.0, 1.0, 0.0))
+    # at 1.0 m the emitter offset is exactly 43.5 pattern cells, a rounding tie; avoid it
+    T1 = look_at(np.array([0.0, 0.0, 0.93]), np.zeros(3), up=(0.0, 1.0, 0.0))
     T2 = T1.copy()
     T2[0, 3] += 0.05
     _, a = r.depth_ir(T1, np.random.default_rng(8))

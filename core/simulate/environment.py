@@ -30,7 +30,8 @@ def pixel_solid_angles(height: int, width: int) -> np.ndarray:
 def direction_to_pixel(d: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     """Directions (..., 3) -> continuous (row, col), pixel centres at integer + 0.5."""
     az = np.arctan2(d[..., 1], d[..., 0])
-    pol = np.arccos(np.clip(d[..., 2] / np.maximum(np.linalg.norm(d, axis=-1), 1e-12), -1.0, 1.0))
+    r = np.sqrt(np.einsum("...k,...k->...", d, d))
+    pol = np.arccos(np.clip(d[..., 2] / np.maximum(r, 1e-12), -1.0, 1.0))
     return pol * (height / np.pi), (az + np.pi) * (width / (2.0 * np.pi))
 
 

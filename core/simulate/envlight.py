@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import environment as envmod
-from .reflectance import normalize, sample_ward, ward
+from .reflectance import dot, normalize, sample_ward, ward
 
 
 class EnvLighting:
@@ -104,13 +104,13 @@ class EnvLighting:
         wi_l, kl = self._sample_texels(ul, rng.random((N, half)), rng.random((N, half)))
         n_, wo_ = np.broadcast_to(n[:, None], wi_l.shape), np.broadcast_to(wo[:, None], wi_l.shape)
         a_ = np.broadcast_to(alpha[:, None], wi_l.shape[:2])
-        ci = (n_ * wi_l).sum(-1)
+        ci = dot(n_, wi_l)
         f = ward(a_, n_, wi_l, wo_)
         pdf_l = self._texel_p[kl] / self._texel_sr[kl]
         h = normalize(wi_l + wo_)
-        ch = np.clip((n_ * h).sum(-1), 1e-9, 1.0)
-        oh = np.clip((wo_ * h).sum(-1), 1e-9, None)
+        ch = np.clip(dot(n_, h), 1e-9, 1.0)
+        oh = np.clip(dot(wo_, h), 1e-9, None)
         pdf_b_of_l = np.exp(-(1 - ch * ch) / (ch * ch) / a_ ** 2) / (np.pi * a_ ** 2 * ch ** 3) / (4 * oh)
         wl = np.where(ci > 0, f * ci / (count_b * pdf_b_of_l + count_l * pdf_l), 0.0)
-        out += (wl[..., None] * self._flat[kl]).sum(1)
+        out += np.einsum("ns,nsc->nc", wl, self._flat[kl])
         return out

@@ -11,13 +11,14 @@ from __future__ import annotations
 import numpy as np
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot products along the last axis, (...,) (einsum: far faster than (a * b).sum(-1))."""
     return np.einsum("...k,...k->...", a, b)
 
 
 def normalize(v: np.ndarray) -> np.ndarray:
     """Unit vectors along the last axis (zero vectors stay zero)."""
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    n = np.sqrt(dot(v, v))[..., None]
     return v / np.where(n > 0, n, 1.0)
 
 
@@ -28,9 +29,9 @@ def ward(alpha, n: np.ndarray, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
     from the surface.
     """
     alpha = np.asarray(alpha, np.float64)
-    ci, co = _dot(n, wi), _dot(n, wo)
+    ci, co = dot(n, wi), dot(n, wo)
     h = normalize(wi + wo)
-    ch = np.clip(_dot(n, h), 1e-9, 1.0)
+    ch = np.clip(dot(n, h), 1e-9, 1.0)
     tan2 = (1.0 - ch * ch) / (ch * ch)
     ok = (ci > 0) & (co > 0)
     denom = 4.0 * np.pi * alpha ** 2 * np.sqrt(np.where(ok, ci * co, 1.0))
@@ -67,10 +68,10 @@ def sample_ward(alpha, n: np.ndarray, wo: np.ndarray, u1: np.ndarray, u2: np.nda
     phi = 2.0 * np.pi * u2
     h = (t[..., None, :] * (sth * np.cos(phi))[..., None] + b[..., None, :] * (sth * np.sin(phi))[..., None]
          + n_ * cth[..., None])
-    oh = _dot(wo_, h)
+    oh = dot(wo_, h)
     wi = 2.0 * oh[..., None] * h - wo_
-    ci = _dot(n_, wi)
-    co = _dot(n, wo)[..., None]
+    ci = dot(n_, wi)
+    co = dot(n, wo)[..., None]
     ok = (ci > 0) & (oh > 0) & (co > 0)
     weight = np.where(ok, oh * cth ** 3 * np.sqrt(np.where(ok, ci / np.where(co > 0, co, 1.0), 0.0)), 0.0)
     pdf_h = np.exp(-tan2 / alpha ** 2) / (np.pi * alpha ** 2 * cth ** 3)

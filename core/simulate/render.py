@@ -13,7 +13,7 @@ import numpy as np
 
 from ..calib.depth import intrinsics
 from .envlight import EnvLighting
-from .reflectance import normalize, ward
+from .reflectance import dot, normalize, ward
 from .scene import BALL, BOARD, NONE, OBJECT, Scene
 from .sensor_depth import DepthModel
 from .sensor_ir import IRModel
@@ -66,7 +66,7 @@ class Renderer:
         surf = hits.kind != NONE
         lit = surf.copy()
         lit[surf] = self.scene.visible_from(hits.point[surf], e_board)
-        cos_view = np.abs((hits.geo_normal * normalize(d)).sum(1))
+        cos_view = np.abs(dot(hits.geo_normal, d)) / np.sqrt(dot(d, d))
         quality = np.where(hits.kind == BALL, self.scene.ball.depth_quality if self.scene.ball else 1.0, 1.0)
 
         def depth_from(sel):
@@ -94,10 +94,10 @@ class Renderer:
         m = lit.copy()
         p, n = hits.point[m], hits.normal[m]
         to_e = e_board - p
-        d_e = np.linalg.norm(to_e, axis=1)
+        d_e = np.sqrt(dot(to_e, to_e))
         wi = to_e / d_e[:, None]
         wo = normalize(T_board_depth[:3, 3] - p)
-        ci = (n * wi).sum(1)
+        ci = dot(n, wi)
         R = T_board_depth[:3, :3]
         p_emitter = (p - T_board_depth[:3, 3]) @ R - self.emitter_m  # emitter shares the camera's axes
         g = self.ir_model.gain_at(self.pattern, p_emitter)
@@ -142,7 +142,7 @@ class Renderer:
         m = k == BALL
         if m.any():
             n = hits.normal[m]
-            r = d[m] - 2.0 * (d[m] * n).sum(1, keepdims=True) * n
+            r = d[m] - 2.0 * dot(d[m], n)[:, None] * n
             L[m] = self.lighting.background(r)
         m = k == OBJECT
         if m.any():

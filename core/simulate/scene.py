@@ -13,6 +13,7 @@ import numpy as np
 
 from .materials import Material
 from .meshes import sphere, vertex_normals
+from .reflectance import normalize
 
 NONE, BOARD, OBJECT, BALL = 0, 1, 2, 3
 
@@ -32,10 +33,12 @@ class Board:
 
     def is_white(self, xy: np.ndarray) -> np.ndarray:
         """(N, 2) board points -> (N,) bool inside a white circle (everything if no markers)."""
-        if not self.markers:
-            return np.ones(len(xy), bool)
-        d2 = ((xy[:, None, :] - np.asarray(self.centers_m)[None]) ** 2).sum(-1)
-        return (d2 <= self.radius_m ** 2).any(1)
+        white = np.zeros(len(xy), bool) if self.markers else np.ones(len(xy), bool)
+        if self.markers:
+            x, y = xy[:, 0], xy[:, 1]
+            for cx, cy in np.asarray(self.centers_m):
+                white |= (x - cx) ** 2 + (y - cy) ** 2 <= self.radius_m ** 2
+        return white
 
     def mesh(self) -> tuple[np.ndarray, np.ndarray]:
         h = self.size_m / 2
@@ -112,26 +115,24 @@ class Scene:
         rays[:, :3] = origin
         rays[:, 3:] = directions
         r = self._rs.cast_rays(o3c.Tensor(rays))
-        t = r["t_hit"].numpy().astype(np.float64)
+        t = r["t_hit"].numpy()
         gid = r["geometry_ids"].numpy()
         hit = np.isfinite(t)
         kind = np.where(hit, self._kinds[np.minimum(gid, len(self._kinds) - 1)], NONE).astype(np.int8)
-        point = origin + np.where(hit, t, 0.0)[:, None] * directions
-        geo_n = r["primitive_normals"].numpy().astype(np.float64)
-        prim = r["primitive_ids"].numpy().astype(np.int64)
-        bary = r["primitive_uvs"].numpy().astype(np.float64)
-        normal = geo_n.copy()
+        point = (rays[:, :3] + np.where(hit, t, 0.0)[:, None] * rays[:, 3:]).astype(np.float64)
+        geo_n = r["primitive_normals"].numpy()
+        prim = r["primitive_ids"].numpy()
+        bary = r["primitive_uvs"].numpy()
+        normal = geo_n.astype(np.float64)
         m = kind == OBJECT
         if m.any():
             f = self.object.faces[prim[m]]
             u, v = bary[m, :1], bary[m, 1:]
             nv = self.object.normals
-            n = (1 - u - v) * nv[f[:, 0]] + u * nv[f[:, 1]] + v * nv[f[:, 2]]
-            normal[m] = n / np.linalg.norm(n, axis=1, keepdims=True)
+            normal[m] = normalize((1 - u - v) * nv[f[:, 0]] + u * nv[f[:, 1]] + v * nv[f[:, 2]])
         m = kind == BALL
         if m.any():
-            normal[m] = (point[m] - self.ball.center_m) / self.ball.radius_m
-            normal[m] /= np.linalg.norm(normal[m], axis=1, keepdims=True)
+            normal[m] = normalize(point[m] - self.ball.center_m)
         return Hits(kind, np.where(hit, t, np.inf), point, normal, geo_n, prim, bary)
 
     def visible_from(self, points: np.ndarray, source: np.ndarray) -> np.ndarray:
@@ -140,7 +141,7 @@ class Scene:
 
         rays = np.empty((len(points), 6), np.float32)
         rays[:, :3] = source
-        rays[:, 3:] = points - source
+        np.subtract(points, source, out=rays[:, 3:], casting="same_kind")
         # the direction is the whole segment, so t = 1 is the point itself
         occluded = self._rs.test_occlusions(o3c.Tensor(rays), tnear=0.0, tfar=0.998).numpy()
         return ~occluded.astype(bool)
@@ -152,7 +153,7 @@ class Scene:
         f = self.object.faces[hits.prim[mask]]
         u, v = hits.bary[mask, 0], hits.bary[mask, 1]
         w = np.stack([1 - u - v, u, v], 1)
-        rho_d = (w[:, :, None] * mat.rho_d[f]).sum(1)
-        rho_d_ir = (w * mat.rho_d_ir[f]).sum(1)
+        rho_d = np.einsum("nk,nkc->nc", w, mat.rho_d[f])
+        rho_d_ir = np.einsum("nk,nk->n", w, mat.rho_d_ir[f])
         cluster = mat.cluster[f[np.arange(len(f)), np.argmax(w, 1)]]
         return {"rho_d": rho_d, "rho_d_ir": rho_d_ir, "cluster": cluster}

@@ -44,14 +44,17 @@ class DepthModel:
         zs = np.where(valid, z_m, 1.0)
         sig_total = self.sigma_disparity(depth_meta) / np.sqrt(np.clip(quality, 1e-3, 1.0))
         sig_cont = np.sqrt(np.maximum(sig_total ** 2 - 1.0 / 12.0, 0.0))
-        disparity = (1.0 / zs - b) / a + sig_cont * rng.standard_normal(n)
+        disparity = (1.0 / zs - b) / a + sig_cont * rng.standard_normal(n, dtype=np.float32)
         denom = a * disparity + b
         z_noisy = np.where(valid & (denom > 0), 1.0 / np.where(denom > 0, denom, 1.0), 0.0)
-        theta = np.degrees(np.arccos(np.clip(cos_view, 0.0, 1.0)))
         g0, g1 = self.grazing_deg
-        p_drop = np.clip((theta - g0) / (g1 - g0), 0.0, 1.0)
-        p_drop = 1.0 - (1.0 - p_drop) * (1.0 - self.weak_return_dropout * (1.0 - np.clip(quality, 0.0, 1.0)))
-        z_noisy[rng.random(n) < p_drop] = 0.0
+        p_drop = self.weak_return_dropout * (1.0 - np.clip(quality, 0.0, 1.0))
+        steep = cos_view < np.cos(np.radians(g0))  # only these need the angle
+        theta = np.degrees(np.arccos(np.clip(cos_view[steep], 0.0, 1.0)))
+        p_graze = np.clip((theta - g0) / (g1 - g0), 0.0, 1.0)
+        p_drop = np.broadcast_to(p_drop, (n,)).copy()
+        p_drop[steep] = 1.0 - (1.0 - p_graze) * (1.0 - p_drop[steep])
+        z_noisy[rng.random(n, dtype=np.float32) < p_drop] = 0.0
         out = metres_to_disparity(z_noisy, depth_meta)
         out[~valid] = DEPTH_NO_VALUE
         return out
