@@ -64,10 +64,10 @@ def feed_from_recording(source) -> dict[str, list]:
 
 def feed_from_virtual(raw_frames: Iterable) -> dict[str, list]:
     """Per-stream wire-frame lists from ``VirtualKinect(...).raw_frames()``: items are
-    ``(stream, bytes)`` pairs or objects with ``.stream`` and ``.data``."""
+    ``(stream, t, bytes)`` / ``(stream, bytes)`` tuples or objects with ``.stream`` and ``.data``."""
     out: dict[str, list] = {"depth": [], "ir": [], "rgb": []}
     for item in raw_frames:
-        stream, data = (item if isinstance(item, tuple) else (item.stream, item.data))[:2]
+        stream, data = (item[0], item[-1]) if isinstance(item, tuple) else (item.stream, item.data)
         out[stream].append(to_wire(stream, data))
     return out
 
