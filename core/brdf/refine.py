@@ -1,0 +1,56 @@
+"""Manual refinement of the clustering (paper §5.2), without rescanning.
+
+The user paints a set of points into a cluster. The clusters losing or gaining points
+are refitted from the BRDF cut's leaf buffers kept in the ReflectanceResult: each
+cluster's pooled buffer is the sum of its leaves' buffers, a leaf split between clusters
+counting for each in proportion to its points there (its samples cannot be told apart).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .brdf_cut import fit_clusters
+from .stage import ReflectanceResult
+
+
+def leaf_membership(labels: np.ndarray, leaf_of_point: np.ndarray, n_leaves: int, k: int) -> np.ndarray:
+    """Share of each leaf's points in each cluster, (L, k) float32 (rows sum to 1)."""
+    m = np.zeros((n_leaves, k), np.float32)
+    np.add.at(m, (leaf_of_point, labels), 1.0)
+    return m / np.maximum(m.sum(1, keepdims=True), 1.0)
+
+
+def reassign(result: ReflectanceResult, point_ids: np.ndarray, cluster: int) -> ReflectanceResult:
+    """Move points to ``cluster`` (an existing index, or K for a new cluster) and refit the
+    affected clusters' alpha. Returns a new result; the input is unchanged."""
+    labels = np.asarray(result.labels, np.int32).copy()
+    ids = np.unique(np.asarray(point_ids, np.int64).ravel())
+    if ids.size == 0:
+        return result
+    if ids.min() < 0 or ids.max() >= len(labels):
+        raise ValueError(f"reassign: point_ids must lie in [0, {len(labels)}), got {ids.min()}..{ids.max()}")
+    k_old = len(result.alpha)
+    if not 0 <= int(cluster) <= k_old:
+        raise ValueError(f"reassign: cluster={cluster} must be an existing cluster 0..{k_old - 1} or {k_old} (new)")
+    affected = np.union1d(np.unique(labels[ids]), [int(cluster)])
+    labels[ids] = int(cluster)
+    k = max(k_old, int(cluster) + 1)
+    memb = leaf_membership(labels, result.leaf_of_point, result.leaf_sums.shape[0], k)
+    r = fit_clusters(result.leaf_sums, memb[:, affected], result.fit_config())
+
+    def put(old: np.ndarray, new: np.ndarray, fill) -> np.ndarray:
+        out = np.concatenate([np.asarray(old), np.full(k - k_old, fill, np.asarray(old).dtype)])
+        out[affected] = new.astype(out.dtype)
+        return out
+
+    ok = r["ok"].astype(bool)
+    messages = [f"cluster {c}: too few IR samples to refit alpha ({int(n)} entries); scan it more"
+                for c, n, good in zip(affected, r["n_samples"], ok) if not good]
+    return dataclasses.replace(
+        result, labels=labels, alpha=put(result.alpha, r["alpha"], np.nan),
+        alpha_sigma=put(result.alpha_sigma, r["alpha_sigma"], np.nan), fit_rms=put(result.fit_rms, r["rms"], np.nan),
+        n_samples=put(result.n_samples, r["n_samples"], 0), fit_ok=put(result.fit_ok, ok, False),
+        rho_s_ir=put(result.rho_s_ir, r["rho_s"], np.nan), diffuse_ir=put(result.diffuse_ir, r["diffuse"], np.nan),
+        messages=messages)

@@ -1,0 +1,224 @@
+"""The reflectance stage (paper §5.1-5.2): IR frames -> BRDF cut -> clusters and Ward alpha.
+
+Consumes the depth+IR pairs of phase "reflectance" and the geometry stage's points and
+poses. Each pair is registered to the points (``project_visible``), converted to
+reflectance with the IR calibration (the "calibrate" stage's result, else gamma = 0.9
+and a background estimated from unlit pixels) and fused into the leaf HBSABs in one
+jitted call. Every ``refresh_every`` frames the cut, clusters and alphas are refreshed
+and reported for the live preview; the leaf buffers are checkpointed so the stage can
+resume.
+
+Options (``settings.options["reflectance"]``): res, min_leaf, bistatic, diffuse,
+w_min, min_cos, refresh_every, checkpoint_every, and the reliability thresholds
+min_weight / min_coverage / w_entry.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Generator
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..calib.depth import depth_to_metres, intrinsics
+from ..calib.ir_noise import background_from_unlit
+from ..frames import paired_depth_ir
+from ..geometry.registration import project_visible
+from ..session import Progress, StageContext
+from . import brdf_cut, hbsab
+from .fit import FitConfig
+from .fusion import fuse_frame
+
+STAGE = "reflectance"
+DEFAULT_GAMMA = 0.9
+SATURATED = 1023
+
+
+@dataclass
+class ReflectanceResult:
+    """Clusters and Ward roughness (docs/architecture.md), plus the BRDF cut's buffers.
+
+    labels (N,) int32; alpha, alpha_sigma, fit_rms (K,) float32; n_samples (K,) int64;
+    fit_ok (K,) bool; rho_s_ir, diffuse_ir (K,) in the buffers' relative units;
+    leaf_sums (L, res^2, NCH) float32 and leaf_of_point (N,) int32 (for :mod:`.refine`);
+    the settings the fit used (res, bistatic, diffuse, w_min, percentile) and the IR
+    calibration (gamma, background).
+    """
+
+    labels: np.ndarray
+    alpha: np.ndarray
+    alpha_sigma: np.ndarray
+    fit_rms: np.ndarray
+    n_samples: np.ndarray
+    fit_ok: np.ndarray
+    rho_s_ir: np.ndarray
+    diffuse_ir: np.ndarray
+    leaf_sums: np.ndarray
+    leaf_of_point: np.ndarray
+    res: int = 32
+    bistatic: bool = True
+    diffuse: str = "fit"
+    w_min: float = 2.0
+    percentile: float = 5.0
+    gamma: float = DEFAULT_GAMMA
+    background: float = 0.0
+    n_frames: int = 0
+    messages: list = field(default_factory=list)
+
+    def fit_config(self) -> FitConfig:
+        return FitConfig(w_min=self.w_min, diffuse=self.diffuse, percentile=self.percentile,
+                         bistatic=bool(self.bistatic))
+
+
+@dataclass(frozen=True)
+class _Options:
+    res: int
+    min_leaf: int
+    bistatic: bool
+    diffuse: str
+    w_min: float
+    min_cos: float
+    refresh_every: int
+    checkpoint_every: int
+    cut: brdf_cut.CutConfig
+
+
+def _options(ctx: StageContext) -> _Options:
+    o = lambda k, d: ctx.settings.option(STAGE, k, d)  # noqa: E731
+    res = int(o("res", 32))
+    hbsab.HbsabConfig(res=res, min_cos=float(o("min_cos", 0.15)))  # validates
+    cut = brdf_cut.CutConfig(min_leaf=int(o("min_leaf", 32)), w_entry=float(o("w_entry", 2.0)),
+                             min_weight=float(o("min_weight", 200.0)),
+                             min_coverage=float(o("min_coverage", 0.5)), seed=int(ctx.settings.seed))
+    return _Options(res, cut.min_leaf, bool(o("bistatic", True)), str(o("diffuse", "fit")),
+                    float(o("w_min", 2.0)), float(o("min_cos", 0.15)), max(1, int(o("refresh_every", 10))),
+                    max(1, int(o("checkpoint_every", 30))), cut)
+
+
+def _expected_frames(frame_times: np.ndarray, t0: float, gap_s: float = 1.0) -> int:
+    """Tracked frames in the run of frame times (no gap over gap_s) that contains t0."""
+    t = np.sort(np.asarray(frame_times, np.float64))
+    if len(t) == 0:
+        return 1
+    k = int(np.clip(np.searchsorted(t, t0), 0, len(t) - 1))
+    gaps = np.flatnonzero(np.diff(t) > gap_s)
+    lo = gaps[gaps < k].max() + 1 if (gaps < k).any() else 0
+    hi = gaps[gaps >= k].min() + 1 if (gaps >= k).any() else len(t)
+    return max(1, hi - lo)
+
+
+def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceResult | None]:
+    geo = ctx.results.get("geometry")
+    if geo is None:
+        raise ValueError("reflectance: the geometry stage's result is missing (run geometry first)")
+    meta = ctx.source.meta
+    phases = [p.get("name") for p in meta.get("phases", [])]
+    if STAGE not in phases:
+        msg = "the recording has no reflectance phase: IR clustering and roughness are skipped"
+        ctx.warn(msg)
+        yield Progress(STAGE, 1.0, msg, warnings=[msg])
+        return None
+    opt = _options(ctx)
+    fit_cfg = FitConfig(w_min=opt.w_min, diffuse=opt.diffuse, bistatic=opt.bistatic)
+    points = np.asarray(geo.points_board, np.float32)
+    normals = np.asarray(geo.normals_board, np.float32)
+    tree = brdf_cut.build_tree(points, normals, opt.cut)
+    pose_of = {int(i): k for k, i in enumerate(np.asarray(geo.frame_ids))}
+    T_all = np.asarray(geo.T_board_depth, np.float64)
+    K_ir, K_d = intrinsics(meta["ir"]), intrinsics(meta["depth"])
+    e_depth = np.asarray(meta.get("emitter", {}).get("position_in_depth_m", [0.075, 0.0, 0.0]), np.float64)
+
+    calib = ctx.results.get("calibrate")
+    gamma = float(getattr(calib, "gamma", DEFAULT_GAMMA)) if calib is not None else DEFAULT_GAMMA
+    bg = float(calib.background) if calib is not None else None
+
+    ck = ctx.checkpoint or {}
+    n_pts = len(points)
+    resumed = "leaf_sums" in ck and tuple(ck["leaf_sums"].shape) == (tree.n_leaves, opt.res ** 2, hbsab.NCH)
+    leaf_sums = jnp.asarray(ck["leaf_sums"] if resumed else hbsab.empty(tree.n_leaves, opt.res))
+    if resumed and bg is None and ck.get("background") is not None:
+        bg = float(ck["background"])
+    start = int(ck.get("next_frame", 0)) if resumed else 0
+    n_frames = int(ck.get("n_frames", 0)) if resumed else 0
+    pts_j = jnp.asarray(points)
+    frames_j = jnp.asarray(hbsab.local_frames(normals))
+    leaf_j = jnp.asarray(tree.leaf_of_point)
+    idx_p = np.zeros(n_pts, np.int32)
+    cnt_p = np.zeros(n_pts, np.float32)
+    val_p = np.zeros(n_pts, bool)
+    clusters: brdf_cut.Clusters | None = None
+    expected = None
+    warned: set[str] = set()
+    next_frame = start
+
+    def snapshot(restart: bool) -> brdf_cut.Clusters:
+        return brdf_cut.refresh(tree, np.asarray(leaf_sums), ctx.settings.n_clusters, opt.cut, fit_cfg,
+                                prev=clusters, restart=restart)
+
+    def checkpoint() -> None:
+        ctx.save_checkpoint({"leaf_sums": np.asarray(leaf_sums), "next_frame": next_frame,
+                             "n_frames": n_frames, "background": bg})
+
+    for depth_fr, ir_fr in paired_depth_ir(ctx.source.frames(STAGE, ("depth", "ir"), start=start)):
+        next_frame = max(depth_fr.i, ir_fr.i) + 1
+        k = pose_of.get(int(depth_fr.i))
+        if expected is None:
+            expected = _expected_frames(geo.frame_times, depth_fr.t)
+        if k is None:
+            yield Progress(STAGE, min(0.99, n_frames / expected), f"frame {depth_fr.i}: not tracked, skipped")
+            continue
+        depth_m = depth_to_metres(depth_fr.data, meta["depth"])
+        ir = np.asarray(ir_fr.data)
+        if bg is None:
+            bg, how = background_from_unlit(ir, depth_m, K_ir, K_d)
+            msg = f"no IR calibration: gamma {gamma:g} and background {bg:.1f} counts {how}"
+            ctx.warn(msg)
+            warned.add(msg)
+        T = T_all[k]
+        idx, pix = project_visible(points, normals, T, K_ir, ir.shape, depth_m=depth_m, K_depth=K_d,
+                                   min_cos=opt.min_cos)
+        c = ir[pix[:, 1], pix[:, 0]].astype(np.float32)
+        m = len(idx)
+        idx_p[:m], cnt_p[:m], val_p[:m] = idx, c, c < SATURATED
+        val_p[m:] = False
+        emitter = T[:3, :3] @ e_depth + T[:3, 3]
+        leaf_sums = fuse_frame(leaf_sums, pts_j, frames_j, leaf_j, jnp.asarray(idx_p), jnp.asarray(cnt_p),
+                               jnp.asarray(val_p), jnp.asarray(T[:3, 3], jnp.float32),
+                               jnp.asarray(emitter, jnp.float32), jnp.float32(bg), jnp.float32(gamma),
+                               res=opt.res, min_cos=opt.min_cos, bistatic=opt.bistatic)
+        n_frames += 1
+        frac = min(0.99, n_frames / expected)
+        if n_frames % opt.refresh_every == 0:
+            clusters = snapshot(restart=clusters is None or clusters.k < ctx.settings.n_clusters)
+            yield Progress(STAGE, frac, _summary(clusters, n_frames),
+                           preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist()},
+                           warnings=list(clusters.messages))
+        else:
+            yield Progress(STAGE, frac, f"fused IR frame {ir_fr.i} ({m} points seen)")
+        if n_frames % opt.checkpoint_every == 0:
+            checkpoint()
+
+    if n_frames == 0:
+        msg = "the reflectance phase has no tracked depth+IR pairs: nothing to fuse"
+        ctx.warn(msg)
+        yield Progress(STAGE, 1.0, msg, warnings=[msg])
+        return None
+    clusters = snapshot(restart=True)
+    for msg in clusters.messages:
+        ctx.warn(msg)
+    yield Progress(STAGE, 1.0, _summary(clusters, n_frames),
+                   preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist()},
+                   warnings=list(clusters.messages))
+    return ReflectanceResult(
+        labels=clusters.labels.astype(np.int32), alpha=clusters.alpha, alpha_sigma=clusters.alpha_sigma,
+        fit_rms=clusters.rms, n_samples=clusters.n_samples, fit_ok=clusters.ok, rho_s_ir=clusters.rho_s,
+        diffuse_ir=clusters.diffuse, leaf_sums=np.asarray(leaf_sums), leaf_of_point=tree.leaf_of_point,
+        res=opt.res, bistatic=opt.bistatic, diffuse=opt.diffuse, w_min=opt.w_min,
+        percentile=fit_cfg.percentile, gamma=gamma, background=float(bg), n_frames=n_frames,
+        messages=list(clusters.messages) + sorted(warned))
+
+
+def _summary(cl: brdf_cut.Clusters, n_frames: int) -> str:
+    parts = [f"{a:.3f}" if ok else "?" for a, ok in zip(cl.alpha, cl.ok)]
+    rel = int(cl.cut_reliable.sum())
+    return f"{n_frames} IR frames; {cl.k} cluster(s), alpha {' / '.join(parts)}; {rel}/{len(cl.cut)} cut nodes reliable"

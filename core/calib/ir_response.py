@@ -1,0 +1,162 @@
+"""IR response curve and emitter intensity distribution from a white sheet (paper §6).
+
+The sensor model (docs/architecture.md): a white Lambertian sheet point at emitter
+distance d_e with incidence cos_i receives ``x = g cos_i / d_e^2``, with the emitter gain
+``g = (t + 3.4) / 57.7`` and ``t ~ Gamma(k, theta)``; the camera reports
+``counts = bg + c x^gamma``. So for the right gamma
+
+    s = (counts - bg)^(1/gamma) d_e^2 / cos_i = c^(1/gamma) g
+
+has the same distribution at every distance. Brute force, as the paper: gamma on a grid
+makes the median of s the same at all distances; then (k, theta) on a grid makes the
+histogram of ``t = 57.7 s / c^(1/gamma) - 3.4`` match Gamma(k, theta), with c^(1/gamma)
+tied to the mean of s (E[g] = (k theta + 3.4) / 57.7).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+T_SHIFT, T_SCALE = 3.4, 57.7
+
+
+@dataclass
+class SheetView:
+    """One emitter-on IR frame of the sheet: counts (M,) at pixels the sheet fills and their
+    geometry factor r = d_e^2 / cos_i (M,) (m^2); distance_m is the sheet's median depth."""
+
+    counts: np.ndarray
+    r: np.ndarray
+    distance_m: float
+
+
+def _plane(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares plane n . p = off through points (M, 3), refit on 1 cm inliers; n faces the camera."""
+    for _ in range(2):
+        c = points.mean(0)
+        n = np.linalg.svd(points - c, full_matrices=False)[2][-1]
+        res = np.abs((points - c) @ n)
+        keep = res < 0.01
+        if keep.sum() < 100 or keep.all():
+            break
+        points = points[keep]
+    if n @ c > 0:  # the camera at the origin is on the normal's side
+        n = -n
+    return n, float(n @ c)
+
+
+def sheet_view(ir: np.ndarray, depth_m: np.ndarray, K_ir: np.ndarray, K_depth: np.ndarray,
+               emitter_m: np.ndarray, frame: str = "", step: int = 2) -> SheetView:
+    """Fit the sheet's plane to the depth frame and intersect every ``step``-th IR pixel's ray with it."""
+    hd, wd = depth_m.shape
+    rr, cc = np.mgrid[0:hd:step, 0:wd:step]
+    z = depth_m[rr, cc]
+    ok = z > 0
+    if ok.sum() < 500:
+        raise ValueError(f"calibration frame {frame}: the sheet fills too few depth pixels ({int(ok.sum())})")
+    P = np.stack([(cc[ok] - K_depth[0, 2]) / K_depth[0, 0] * z[ok], (rr[ok] - K_depth[1, 2]) / K_depth[1, 1] * z[ok],
+                  z[ok]], 1)
+    n, off = _plane(P)
+    h, w = ir.shape
+    rows, cols = np.mgrid[0:h:step, 0:w:step]
+    ray = np.stack([(cols - K_ir[0, 2]) / K_ir[0, 0], (rows - K_ir[1, 2]) / K_ir[1, 1], np.ones(cols.shape)], -1)
+    t = off / (ray @ n)
+    p = ray * t[..., None]
+    # The depth frame must see the sheet there too (no holes, no sheet edge).
+    cd = np.rint(p[..., 0] / p[..., 2] * K_depth[0, 0] + K_depth[0, 2]).astype(np.int64)
+    rd = np.rint(p[..., 1] / p[..., 2] * K_depth[1, 1] + K_depth[1, 2]).astype(np.int64)
+    inside = (t > 0) & (cd >= 0) & (cd < wd) & (rd >= 0) & (rd < hd)
+    dm = np.zeros(t.shape)
+    dm[inside] = depth_m[rd[inside], cd[inside]]
+    good = inside & (dm > 0) & (np.abs(dm - p[..., 2]) < 0.02)
+    to_e = np.asarray(emitter_m, np.float64) - p[good]
+    d_e = np.linalg.norm(to_e, axis=1)
+    cos_i = (to_e @ n) / d_e
+    keep = cos_i > 0.2
+    return SheetView(ir[rows, cols][good][keep].astype(np.float64), (d_e ** 2 / cos_i)[keep],
+                     float(np.median(p[good][:, 2])))
+
+
+def _s(view: SheetView, bg: float, gamma: float) -> np.ndarray:
+    y = view.counts - bg
+    return np.sign(y) * np.abs(y) ** (1.0 / gamma) * view.r
+
+
+def gamma_by_stationarity(views: list[SheetView], bg: float, grid: np.ndarray | None = None
+                          ) -> tuple[float, np.ndarray, np.ndarray]:
+    """The gamma whose s has the same median at every distance: (gamma, grid, cost (G,))."""
+    grid = np.round(np.arange(0.50, 1.5001, 0.001), 4) if grid is None else np.asarray(grid)
+    if len({round(v.distance_m, 2) for v in views}) < 2:
+        raise ValueError("IR response: the sheet must be seen at two or more distances")
+    # median(s) = median((counts - bg)^(1/gamma) r): precompute log terms per view.
+    cost = np.empty(len(grid))
+    for j, g in enumerate(grid):
+        med = np.array([np.median(np.log(np.maximum(_s(v, bg, g), 1e-12))) for v in views])
+        cost[j] = med.var()
+    return float(grid[np.argmin(cost)]), grid, cost
+
+
+def _gamma_pdf(t: np.ndarray, k: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    tt = np.maximum(t, 1e-12)
+    lg = np.vectorize(math.lgamma)(k)
+    logp = (k - 1) * np.log(tt) - tt / theta - k * np.log(theta) - lg
+    return np.where(t > 0, np.exp(logp), 0.0)
+
+
+def shifted_gamma_fit(s: np.ndarray, k_grid: np.ndarray | None = None, theta_grid: np.ndarray | None = None,
+                      n_bins: int = 120) -> tuple[float, float, float]:
+    """Brute-force (k, theta) of s = a (t + 3.4), t ~ Gamma(k, theta), a tied to the mean of s.
+
+    Returns (k, theta, a). The score is the squared difference of the histograms of
+    u = s / mean(s) and of the model's u = (t + 3.4) / (k theta + 3.4).
+    """
+    k_grid = np.round(np.arange(0.8, 3.001, 0.02), 3) if k_grid is None else np.asarray(k_grid)
+    theta_grid = np.round(np.arange(1.0, 5.001, 0.02), 3) if theta_grid is None else np.asarray(theta_grid)
+    s = np.asarray(s, np.float64)
+    s = s[np.isfinite(s)]
+    u = s / s.mean()
+    hi = float(np.quantile(u, 0.999))
+    edges = np.linspace(0.0, hi, n_bins + 1)
+    emp = np.histogram(u, edges)[0] / len(u)
+    sub = 8
+    mids = edges[:-1, None] + (np.arange(sub) + 0.5)[None] / sub * (edges[1] - edges[0])
+    K, TH = np.meshgrid(k_grid, theta_grid, indexing="ij")
+    m = K * TH + T_SHIFT
+    best = (np.inf, 0, 0)
+    for i in range(len(k_grid)):
+        mi = m[i][:, None, None]
+        t = mi * mids[None] - T_SHIFT
+        pdf = mi * _gamma_pdf(t, K[i][:, None, None], TH[i][:, None, None])
+        model = pdf.mean(-1) * (edges[1] - edges[0])
+        score = ((model - emp[None]) ** 2).sum(-1)
+        j = int(np.argmin(score))
+        if score[j] < best[0]:
+            best = (float(score[j]), i, j)
+    _, i, j = best
+    k, th = float(k_grid[i]), float(theta_grid[j])
+    return k, th, float(s.mean() / (k * th + T_SHIFT))
+
+
+@dataclass
+class IrResponse:
+    gamma: float
+    k: float
+    theta: float
+    gain_c: float
+
+
+def calibrate_response(views: list[SheetView], bg: float, max_saturated: float = 0.002,
+                       saturation: float = 1023.0) -> IrResponse:
+    """gamma by stationarity over all views, (k, theta, c) from views with few saturated pixels."""
+    gamma, _, _ = gamma_by_stationarity(views, bg)
+    clean = [v for v in views if np.mean(v.counts >= saturation) <= max_saturated]
+    if not clean:
+        raise ValueError("IR response: every view of the sheet saturates; record it from farther away")
+    # The nearest clean distance has the best signal to noise for the distribution's shape.
+    near = min(round(v.distance_m, 2) for v in clean)
+    s = np.concatenate([_s(v, bg, gamma) for v in clean if round(v.distance_m, 2) <= near + 0.05])
+    k, theta, a = shifted_gamma_fit(s)
+    # s = c^(1/gamma) g and g = (t + 3.4) / 57.7, so a = c^(1/gamma) / 57.7.
+    return IrResponse(gamma, k, theta, float((a * T_SCALE) ** gamma))
