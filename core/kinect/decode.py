@@ -23,17 +23,19 @@ def unpack_bits(buf: bytes | np.ndarray, nbits: int, shape: tuple[int, int]) -> 
     need = n_pix * nbits // 8
     if raw.size != need:
         raise ValueError(f"unpack_bits: {nbits}-bit {shape[1]}x{shape[0]} frame needs {need} bytes, got {raw.size}")
-    # One group of nbits bytes holds 8 pixels. Two zero bytes of padding let every pixel
-    # read a 24-bit window without bounds checks.
-    groups = np.zeros((n_pix // 8, nbits + 2), dtype=np.uint32)
-    groups[:, :nbits] = raw.reshape(-1, nbits)
-    out = np.empty((n_pix // 8, 8), dtype=np.uint16)
-    mask = (1 << nbits) - 1
+    # One group of nbits bytes holds 8 pixels. Two big-endian 64-bit windows per group,
+    # one at its first byte and one ending at its last, cover every pixel whole, so each
+    # pixel is one shift and mask of a machine word.
+    groups = raw.reshape(-1, nbits)
+    heads = np.ascontiguousarray(groups[:, :8]).view(">u8")[:, 0].astype(np.uint64)
+    tails = np.ascontiguousarray(groups[:, nbits - 8:]).view(">u8")[:, 0].astype(np.uint64)
+    tail_start = 8 * (nbits - 8)
+    out = np.empty((groups.shape[0], 8), dtype=np.uint16)
+    mask = np.uint64((1 << nbits) - 1)
     for k in range(8):
-        bit = k * nbits
-        j, r = divmod(bit, 8)
-        window = (groups[:, j] << 16) | (groups[:, j + 1] << 8) | groups[:, j + 2]
-        out[:, k] = (window >> (24 - r - nbits)) & mask
+        end = (k + 1) * nbits
+        word, shift = (heads, 64 - end) if end <= 64 else (tails, 64 - (end - tail_start))
+        out[:, k] = (word >> np.uint64(shift)) & mask
     return out.reshape(shape)
 
 
