@@ -1,7 +1,7 @@
 """The subcommands of ``./appfusion`` once the venv exists (or inside a real Blender).
 
 Each prints progress lines on stdout and returns an exit code: 0 success, 1 a stage or
-command failed, 2 bad arguments or input.
+command failed, 2 bad arguments or input, 3 the Kinect could not be used.
 """
 from __future__ import annotations
 
@@ -168,8 +168,19 @@ COMMANDS = {"test": _cmd_test, "simulate": _cmd_simulate, "import": _cmd_import,
 
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
+    from ..core.kinect.errors import KinectError
+
     try:
         return COMMANDS[args.cmd](args)
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"appfusion {args.cmd}: {e}", file=sys.stderr, flush=True)
         return 2
+    except KinectError as e:
+        print(f"appfusion {args.cmd}: Kinect: {e}", file=sys.stderr, flush=True)
+        return 3
+    except Exception as e:  # a stage failed: say which and why; the traceback goes to stderr too
+        import traceback
+
+        traceback.print_exc()
+        print(f"appfusion {args.cmd}: failed: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+        return 1

@@ -39,7 +39,7 @@ def build(sess, src, missing: dict, failed: str | None, total_s: float) -> dict:
 
 def frame_counts(src) -> dict:
     """Frames per phase and stream, and dropped frames, from the source's index if it has one."""
-    index = getattr(src, "index", None)
+    index = getattr(src, "entries", None)
     if index is None:
         return {}
     counts: dict = {}

@@ -1,0 +1,143 @@
+"""``./appfusion evaluate``: accuracy against ground truth on virtual Kinect sessions.
+
+Each figure carries its target (the issues' acceptance bars) and a looser *gate*: CI
+fails only when a figure crosses its gate (a wrong result), never on a missed target,
+so a regression is visible in the table without timing noise failing the build.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_PRESETS = ("three-materials", "fig7-ball", "diffuse-only", "spot")
+QUICK_PRESETS = ("three-materials",)
+
+# metric -> (comparison, target, gate); per-preset overrides below.
+TARGETS = {
+    "ate_m": ("<=", 0.005, 0.03),
+    "surface_mean_m": ("<=", 0.002, 0.01),
+    "board_translation_m": ("<=", 0.002, 0.01),
+    "board_rotation_deg": ("<=", 0.5, 3.0),
+    "environment_rel_rmse": ("<=", 0.10, 0.5),
+    "label_accuracy": (">=", 0.95, 0.6),
+    "alpha_rel_err_max": ("<=", 0.05, 0.5),
+    "rho_d_rmse_max": ("<=", 0.03, 0.15),
+    "rho_s_rel_err_max": ("<=", 0.15, 0.6),
+    "render_psnr_db": (">=", 30.0, 20.0),
+    "sevenscenes_ate_m": ("<=", 0.03, 0.15),
+}
+PRESET_TARGETS = {
+    "fig7-ball": {"label_accuracy": (">=", 0.80, 0.4), "alpha_rel_err_max": ("<=", 0.15, 0.6)},
+}
+
+
+def _target(preset: str, key: str):
+    return PRESET_TARGETS.get(preset, {}).get(key, TARGETS.get(key))
+
+
+def _flatten(acc: dict) -> dict:
+    out = {}
+    for k, v in acc.items():
+        if isinstance(v, list):
+            finite = [x for x in v if x is not None]
+            if finite and k.endswith("rmse"):
+                out[f"{k}_max"] = max(finite)
+            out[k] = v
+        else:
+            out[k] = v
+    return out
+
+
+def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, log=print) -> dict:
+    from ..appfusion_addon import batch
+    from ..core.recording.reader import RecordingSource
+    from ..core.session import Settings
+    from ..core.simulate.session import simulate_recording
+
+    rec = root / f"{preset}-s{seed}.afrec"
+    if not (rec / "frames.jsonl").is_file():
+        log(f"[evaluate] simulating {preset} (seed {seed})")
+        simulate_recording(preset, rec, seed=seed, frames=frames, overwrite=True)
+    src = RecordingSource(rec)
+    # Evaluation uses the true cluster count, as a user would choose it for the object.
+    materials = src.groundtruth.materials() if src.groundtruth is not None else None
+    k = len(materials) if materials else 3
+    settings = Settings(n_clusters=max(1, k), texture_size=512, seed=seed).validate()
+    t0 = time.perf_counter()
+    report = batch.scan(str(rec), root / f"{preset}-s{seed}-asset", settings=settings, force=True,
+                        render=False, log=lambda m: None, source=src)
+    figures = _flatten(report.get("accuracy", {}))
+    figures["scan_s"] = time.perf_counter() - t0
+    figures["missing_stages"] = report.get("missing_stages", {})
+    return figures
+
+
+def evaluate_sevenscenes(root: Path, log=print) -> dict:
+    from ..appfusion_addon import batch
+    from ..core.recording.importer import import_source
+
+    src = REPO.parent / "shared" / "data" / "real" / "7scenes-a"
+    if not src.is_dir():
+        return {"skipped": f"{src} is absent"}
+    rec = root / "7scenes-a.afrec"
+    if not (rec / "frames.jsonl").is_file():
+        import_source(src, rec)
+    report = batch.scan(str(rec), root / "7scenes-a-asset", stages=["geometry"], force=True,
+                        render=False, log=lambda m: None)
+    return {"sevenscenes_ate_m": report.get("accuracy", {}).get("ate_m")}
+
+
+def check(preset: str, figures: dict) -> list[str]:
+    """Figures that cross their gate (wrong results): the CI failures."""
+    bad = []
+    for key, val in figures.items():
+        t = _target(preset, key)
+        if t is None or not isinstance(val, (int, float)):
+            continue
+        op, _, gate = t
+        if math.isnan(val) or (op == "<=" and val > gate) or (op == ">=" and val < gate):
+            bad.append(f"{preset}: {key} = {val:.4g} crosses the gate {op} {gate}")
+    return bad
+
+
+def format_rows(results: dict) -> str:
+    lines = [f"{'preset':18s} {'figure':24s} {'value':>10s}  target"]
+    for preset, figs in results.items():
+        for key, val in figs.items():
+            t = _target(preset, key)
+            if isinstance(val, (int, float)) and t is not None:
+                op, tgt, _ = t
+                ok = (val <= tgt) if op == "<=" else (val >= tgt)
+                lines.append(f"{preset:18s} {key:24s} {val:10.4g}  {op} {tgt} {'ok' if ok else 'MISSED'}")
+            elif key == "missing_stages" and val:
+                lines.append(f"{preset:18s} {'missing stages':24s} {', '.join(val)}")
+    return "\n".join(lines)
+
+
+def main(presets: list[str] | None = None, json_path: Path | None = None, quick: bool = False,
+         root: Path | None = None, log=print) -> int:
+    root = Path(root or REPO / "out" / "evaluate")
+    root.mkdir(parents=True, exist_ok=True)
+    presets = list(presets or (QUICK_PRESETS if quick else DEFAULT_PRESETS))
+    frames = 120 if quick else None
+    results, failures = {}, []
+    for p in presets:
+        try:
+            results[p] = evaluate_preset(p, root, frames, log=log)
+        except Exception as e:  # a crash is a failure, but the other presets still run
+            results[p] = {"error": f"{type(e).__name__}: {e}"}
+            failures.append(f"{p}: crashed: {type(e).__name__}: {e}")
+            continue
+        failures += check(p, results[p])
+    if not quick:
+        results["7scenes-a"] = evaluate_sevenscenes(root, log=log)
+        failures += check("7scenes-a", results["7scenes-a"])
+    log(format_rows(results))
+    for f in failures:
+        log(f"[evaluate] GATE: {f}")
+    if json_path:
+        Path(json_path).write_text(json.dumps({"results": results, "failures": failures}, indent=1, default=str))
+    return 1 if failures else 0
