@@ -7,6 +7,8 @@ hide in both the simulator and the solver (a test checks they agree).
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 ENVIRONMENTS = ("office", "outdoor-sky", "uniform")
@@ -137,12 +139,13 @@ def uniform(height: int = 64, radiance=(1.0, 1.0, 1.0)) -> np.ndarray:
     return np.broadcast_to(np.asarray(radiance, np.float32), (height, 2 * height, 3)).copy()
 
 
+@lru_cache(maxsize=4)
 def make(name: str) -> np.ndarray:
-    """The named environment map, (H, 2H, 3) float32."""
-    if name == "office":
-        return office()
-    if name == "outdoor-sky":
-        return outdoor_sky()
-    if name == "uniform":
-        return uniform()
-    raise ValueError(f"environment {name!r} is unknown; choose one of {ENVIRONMENTS}")
+    """The named environment map, (H, 2H, 3) float32, read-only (cached: maps are
+    deterministic and a second of work each)."""
+    builders = {"office": office, "outdoor-sky": outdoor_sky, "uniform": uniform}
+    if name not in builders:
+        raise ValueError(f"environment {name!r} is unknown; choose one of {ENVIRONMENTS}")
+    img = builders[name]()
+    img.flags.writeable = False
+    return img

@@ -18,6 +18,16 @@ from . import environment as envmod
 from .reflectance import dot, normalize, sample_ward, ward
 
 
+def for_environment(name: str) -> "EnvLighting":
+    """The lighting of a named environment (cached alongside the map)."""
+    if name not in _CACHE:
+        _CACHE[name] = EnvLighting(envmod.make(name))
+    return _CACHE[name]
+
+
+_CACHE: dict[str, "EnvLighting"] = {}
+
+
 class EnvLighting:
     """Precomputed lighting of one environment map (H, 2H, 3) in the board frame."""
 

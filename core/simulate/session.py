@@ -17,7 +17,7 @@ from ..kinect.decode import pack_bits
 from ..recording.writer import RecordingWriter, default_meta
 from . import environment as envmod
 from . import presets as P
-from .envlight import EnvLighting
+from .envlight import EnvLighting, for_environment
 from .render import Renderer
 from .scene import Ball, Board, Scene
 from .sensor_depth import DepthModel
@@ -85,7 +85,7 @@ class VirtualKinect:
         self.object = pr.build_object(mesh_dir)
         self.ball = Ball(np.array([0.0, 0.0, 0.05]), 0.05)
         self.environment = envmod.make(pr.environment)
-        self.lighting = EnvLighting(self.environment)
+        self.lighting = for_environment(pr.environment)
         self._models(self.lighting, self.board)
         self._renderers = {}
         object_scene = Scene(self.board, obj=self.object)
