@@ -66,20 +66,35 @@ def decode_only(traffic) -> float:
     return time.process_time() - t0
 
 
+def measure(repeats: int = 7) -> dict:
+    """Fractions of one core for parse+assemble, decode, and both, over ``repeats`` runs."""
+    traffic = [(DEPTH_11, unpack_depth11, one_second(DEPTH_11, 1)), (IR_10, unpack_ir10, one_second(IR_10, 2))]
+    return {"packets": sum(len(t) * PPT for _, _, t in traffic),
+            "full": [run(traffic, True) for _ in range(repeats)],
+            "assemble": [run(traffic, False) for _ in range(repeats)],
+            "decode": [decode_only(traffic) for _ in range(repeats)]}
+
+
+def collect(quick: bool) -> list:
+    from appfusion.benchmarks.common import Metric
+
+    r = measure(3 if quick else 7)
+    names = {"assemble": "kinect: parse + assemble depth+IR @30 fps", "decode": "kinect: decode depth+IR @30 fps",
+             "full": "kinect: parse + assemble + decode depth+IR @30 fps"}
+    return [Metric(names[k], 100 * statistics.median(v), "% core", target="<= 25" if k == "full" else None,
+                   min=100 * min(v), max=100 * max(v), runs=len(v)) for k, v in r.items() if k != "packets"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args()
-    traffic = [(DEPTH_11, unpack_depth11, one_second(DEPTH_11, 1)), (IR_10, unpack_ir10, one_second(IR_10, 2))]
-    n_pk = sum(len(t) * PPT for _, _, t in traffic)
-    full = [run(traffic, True) for _ in range(args.repeats)]
-    asm = [run(traffic, False) for _ in range(args.repeats)]
-    dec = [decode_only(traffic) for _ in range(args.repeats)]
+    r = measure(args.repeats)
     med = statistics.median
-    print(f"depth+IR 30 fps, 1 s of traffic ({n_pk} packet slots, 60 frames), median of {args.repeats}:")
-    print(f"  parse + assemble:           {100 * med(asm):5.1f} % of one core")
-    print(f"  decode (unpack 11/10-bit):  {100 * med(dec):5.1f} % of one core")
-    print(f"  parse + assemble + decode:  {100 * med(full):5.1f} % of one core   (target <= 25 %)")
+    print(f"depth+IR 30 fps, 1 s of traffic ({r['packets']} packet slots, 60 frames), median of {args.repeats}:")
+    print(f"  parse + assemble:           {100 * med(r['assemble']):5.1f} % of one core")
+    print(f"  decode (unpack 11/10-bit):  {100 * med(r['decode']):5.1f} % of one core")
+    print(f"  parse + assemble + decode:  {100 * med(r['full']):5.1f} % of one core   (target <= 25 %)")
 
 
 if __name__ == "__main__":
