@@ -1,0 +1,204 @@
+"""Known-answer tests for core/bake: ball pivoting, UVs, rasterising, baking, export, stage."""
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from appfusion.core.bake.bake import (bake_vertex_labels, bake_vertex_values, dilate_sources,
+                                      fill_unseen, rasterize)
+from appfusion.core.bake.export import MAP_FILES, read_obj, write_maps, write_obj
+from appfusion.core.bake.mesh import ball_pivot, boundary_edge_count
+from appfusion.core.bake.stage import run_finalize
+from appfusion.core.bake.uv import unwrap
+from appfusion.core.exr import read_exr
+from appfusion.core.session import Settings, StageContext
+
+
+def sphere_points(n: int, radius: float = 0.05, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Random points on a sphere at the origin and their outward normals."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return (radius * d).astype(np.float32), d.astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def sphere_mesh():
+    p, nrm = sphere_points(3000)
+    return p, nrm, ball_pivot(p, nrm)
+
+
+def test_ball_pivot_sphere_is_watertight_genus_zero(sphere_mesh):
+    p, _, m = sphere_mesh
+    assert boundary_edge_count(m.faces) == 0
+    edges = np.unique(np.sort(np.concatenate([m.faces[:, [0, 1]], m.faces[:, [1, 2]], m.faces[:, [2, 0]]]), 1), axis=0)
+    assert len(m.vertices) - len(edges) + len(m.faces) == 2  # Euler characteristic of a sphere
+    # Vertices are the sample points themselves, and point_index says which.
+    np.testing.assert_array_equal(m.vertices, p[m.point_index])
+    assert len(m.vertices) >= 0.99 * len(p)
+    # Faces wind outward: the face normal agrees with the position (centre at the origin).
+    tri = m.vertices[m.faces].astype(np.float64)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert (np.einsum("ij,ij->i", fn, tri.mean(1)) > 0).mean() > 0.99
+
+
+def test_ball_pivot_rejects_bad_input():
+    p, n = sphere_points(100)
+    with pytest.raises(ValueError, match="normals"):
+        ball_pivot(p, n[:50])
+    p[3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        ball_pivot(p, n)
+
+
+def test_rasterize_one_triangle_known_texels():
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    tm = rasterize(uv, np.array([[0, 1, 2]]), 4, dilate_px=0)
+    # Texel (row r, col c) has centre u = (c + .5)/4, v = 1 - (r + .5)/4: inside iff c <= r.
+    r, c = np.mgrid[0:4, 0:4]
+    np.testing.assert_array_equal(tm.covered, c <= r)
+    # Barycentrics reproduce the texel centre.
+    b = tm.bary[tm.covered]
+    uc = (c[tm.covered] + 0.5) / 4
+    vc = 1 - (r[tm.covered] + 0.5) / 4
+    np.testing.assert_allclose(b @ uv, np.stack([uc, vc], 1), atol=1e-6)
+
+
+def test_bake_reproduces_constant_and_linear_fields(sphere_mesh):
+    _, _, m = sphere_mesh
+    atlas = unwrap(m.vertices, m.faces, 256)
+    assert atlas.uv.min() >= 0 and atlas.uv.max() <= 1 and len(atlas.faces) == len(m.faces)
+    assert set(np.unique(atlas.vertex_source)) == set(range(len(m.vertices)))
+    tm = rasterize(atlas.uv, atlas.faces, 256)
+    assert tm.covered.mean() > 0.2
+    reach = tm.source >= 0
+    const = bake_vertex_values(tm, atlas.faces, np.tile([0.25, 0.5, 0.75], (len(atlas.uv), 1)))
+    np.testing.assert_allclose(const[reach], np.tile([0.25, 0.5, 0.75], (reach.sum(), 1)), atol=1e-6)
+    assert (const[~reach] == 0).all()
+    # A field linear in position is interpolated exactly: texel value == value at the texel's 3D point.
+    pos = m.vertices[atlas.vertex_source].astype(np.float64)
+    z = bake_vertex_values(tm, atlas.faces, pos[:, 2])
+    p3 = np.einsum("nk,nkc->nc", tm.bary[tm.covered], pos[atlas.faces[tm.face[tm.covered]]])
+    np.testing.assert_allclose(z[tm.covered], p3[:, 2], atol=1e-6)
+
+
+def test_dilation_fills_seams_from_the_nearest_chart_texel():
+    valid = np.zeros((6, 6), bool)
+    valid[2, 2] = True
+    src = dilate_sources(valid, 2)
+    assert (src[0:5, 0:5] == 2 * 6 + 2).all()  # within 2 steps (8-neighbour)
+    assert (src[5, :] == -1).all() and (src[:, 5] == -1).all()
+    # Two charts side by side: a gutter texel copies the nearer chart, never a blend.
+    valid = np.zeros((1, 7), bool)
+    valid[0, 0] = valid[0, 6] = True
+    src = dilate_sources(valid, 3)
+    np.testing.assert_array_equal(src[0], [0, 0, 0, 0, 6, 6, 6])
+
+
+def test_cluster_labels_are_not_blended():
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    tm = rasterize(uv, np.array([[0, 1, 2]]), 8, dilate_px=8)
+    lab = bake_vertex_labels(tm, np.array([[0, 1, 2]]), np.array([3, 5, 7]))
+    assert set(np.unique(lab)) == {3, 5, 7}
+
+
+def test_fill_unseen_grows_from_seen_neighbours():
+    # A strip of triangles: vertices 0..5 along a line pairwise joined.
+    faces = np.array([[0, 1, 2], [1, 3, 2], [2, 3, 4], [3, 5, 4]])
+    vals = np.array([1.0, 3.0, 0.0, 0.0, 0.0, 0.0])
+    seen = np.array([True, True, False, False, False, False])
+    out = fill_unseen(vals, seen, faces)
+    assert out[2] == pytest.approx(2.0) and out[3] == pytest.approx(3.0)  # ring 1: means of seen neighbours
+    assert out[4] == pytest.approx(2.5) and out[5] == pytest.approx(3.0)  # ring 2: from ring 1
+    np.testing.assert_array_equal(fill_unseen(vals, np.zeros(6, bool), faces), 0.0)
+
+
+def test_exr_and_obj_round_trip(tmp_path, sphere_mesh):
+    rng = np.random.default_rng(1)
+    maps = {"albedo": rng.random((16, 16, 3)).astype(np.float32), "roughness": rng.random((16, 16)).astype(np.float32)}
+    paths = write_maps(tmp_path, maps)
+    for name, img in maps.items():
+        np.testing.assert_array_equal(read_exr(paths[name]), img)
+    _, _, m = sphere_mesh
+    uv = rng.random((len(m.vertices), 2)).astype(np.float32)
+    write_obj(tmp_path / "mesh.obj", m.vertices, m.faces, uv)
+    v, f, t = read_obj(tmp_path / "mesh.obj")
+    np.testing.assert_allclose(v, m.vertices, atol=1e-6)
+    np.testing.assert_array_equal(f, m.faces)
+    np.testing.assert_allclose(t, uv, atol=1e-6)
+    with pytest.raises(ValueError, match="unknown map"):
+        write_maps(tmp_path, {"nope": maps["roughness"]})
+
+
+def _ctx(tmp_path, n=3000, with_albedo=True):
+    p, nrm = sphere_points(n, seed=2)
+    labels = (p[:, 2] > 0).astype(np.int32)
+    rho_d = np.stack([0.5 + 5 * p[:, 2], np.full(n, 0.3), np.full(n, 0.2)], 1).astype(np.float32)
+    seen = np.where(p[:, 2] < -0.04, 0, 3).astype(np.int32)  # the bottom cap was never seen
+    results = {
+        "geometry": SimpleNamespace(points_board=p, normals_board=nrm),
+        "reflectance": SimpleNamespace(labels=labels, alpha=np.array([0.1, 0.3], np.float32),
+                                       fit_rms=np.array([0.01, 0.02])),
+    }
+    if with_albedo:
+        results["albedo"] = SimpleNamespace(rho_d=np.where(seen[:, None] > 0, rho_d, 0), seen_count=seen,
+                                            rho_s=np.array([[0.04, 0.04, 0.04], [0.1, 0.05, 0.0]], np.float32))
+    settings = Settings(texture_size=256, options={"finalize": {"output_dir": str(tmp_path / "asset")}})
+    return StageContext("finalize", None, settings, results, tmp_path), p, rho_d
+
+
+def _run(ctx):
+    gen = run_finalize(ctx)
+    progress = []
+    while True:
+        try:
+            progress.append(next(gen))
+        except StopIteration as stop:
+            return stop.value, progress
+
+
+def test_finalize_stage_writes_the_asset(tmp_path):
+    ctx, p, rho_d = _ctx(tmp_path)
+    res, progress = _run(ctx)
+    assert progress[-1].fraction == 1.0 and len(progress) >= 5
+    out = tmp_path / "asset"
+    for name in MAP_FILES:
+        assert (out / MAP_FILES[name]).is_file(), name
+    v, f, uv = read_obj(out / "mesh.obj")
+    np.testing.assert_array_equal(f, res.faces)
+    clusters = json.loads((out / "clusters.json").read_text())["clusters"]
+    assert [c["point_count"] for c in clusters] == np.bincount((p[:, 2] > 0).astype(int)).tolist()
+    assert clusters[1]["ward_alpha"] == pytest.approx(0.3) and clusters[1]["rho_s"][1] == pytest.approx(0.05)
+    assert clusters[1]["principled"]["specular_tint"] == pytest.approx([1.0, 0.5, 0.0])
+    assert clusters[0]["fit_residual"] == pytest.approx(0.01)
+    # Albedo where seen matches the field at the texel's 3D point; unseen is filled and marked.
+    tm = rasterize(uv, f, 256)
+    pos = np.einsum("nk,nkc->nc", tm.bary[tm.covered], v[f[tm.face[tm.covered]]])
+    albedo = read_exr(out / "albedo.exr")[tm.covered]
+    coverage = read_exr(out / "coverage.exr")[tm.covered]
+    well_seen = coverage > 0.999
+    assert well_seen.mean() > 0.8
+    np.testing.assert_allclose(albedo[well_seen, 0], 0.5 + 5 * pos[well_seen, 2], atol=2e-3)
+    bottom = pos[:, 2] < -0.046
+    assert (coverage[bottom] == 0).all()
+    assert np.all(np.abs(albedo[bottom, 0] - (0.5 + 5 * -0.04)) < 0.05)  # filled from the seen rim
+    clusters_map = read_exr(out / "clusters.exr")[tm.covered]
+    agree = clusters_map == (pos[:, 2] > 0)
+    assert agree.mean() > 0.97
+    rough = read_exr(out / "roughness.exr")[tm.covered]
+    np.testing.assert_allclose(np.unique(np.round(rough[np.abs(pos[:, 2]) > 0.01], 4)),
+                               np.round(res.roughness, 4), atol=1e-4)
+
+
+def test_finalize_without_albedo_is_roughness_only(tmp_path):
+    ctx, _, _ = _ctx(tmp_path, with_albedo=False)
+    (tmp_path / "asset").mkdir()
+    (tmp_path / "asset" / "albedo.exr").write_bytes(b"old")
+    res, progress = _run(ctx)
+    out = tmp_path / "asset"
+    assert any("roughness only" in w for w in ctx.warnings)
+    assert (out / "roughness.exr").is_file() and not (out / "albedo.exr").exists()
+    assert not res.has_albedo
