@@ -19,7 +19,6 @@ def white_reference(rgb: np.ndarray, T_board_cam: np.ndarray, K: np.ndarray, mar
     T = np.asarray(T_board_cam, np.float64)
     pc = (P - T[:3, 3]) @ T[:3, :3]
     samples = []
-    yy, xx = np.mgrid[0:h, 0:w]
     for p in pc:
         if p[2] <= 0.05:
             continue
@@ -30,7 +29,8 @@ def white_reference(rgb: np.ndarray, T_board_cam: np.ndarray, K: np.ndarray, mar
             continue
         i0, i1, j0, j1 = int(v - r), int(v + r) + 1, int(u - r), int(u + r) + 1
         patch = rgb[i0:i1, j0:j1]
-        disk = (yy[i0:i1, j0:j1] - v) ** 2 + (xx[i0:i1, j0:j1] - u) ** 2 <= r * r
+        yy, xx = np.mgrid[i0:i1, j0:j1]
+        disk = (yy - v) ** 2 + (xx - u) ** 2 <= r * r
         ok = disk & (patch.max(-1) < SATURATED)
         samples.append(patch[ok])
     if not samples or sum(len(s) for s in samples) == 0:

@@ -2,7 +2,12 @@
 
 D: the table of :mod:`.diffuse_table`.
 
-S: filtered importance sampling of the Ward lobe. N fixed half vectors per alpha,
+S, for clusters with alpha >= COARSE_MIN_ALPHA (0.15): the exact sum of :mod:`.exact`
+over the 2 x 32^2 level of the environment's box mip pyramid (2048 texels instead of
+32768); a broad lobe hardly changes over a 32^2 texel, so the sum stays within 0.5 %
+of the full one on average (bench).
+
+S, for sharper lobes: filtered importance sampling of the Ward lobe. N fixed half vectors per alpha,
 h_k at tan(theta_h) = alpha sqrt(-ln u_k), phi_k = 2 pi v_k (a stratified lattice),
 are placed in the frame of (n, plane of wo) and reflected about h_k to w_k. With the
 Ward sampling density the estimator's weight is smooth,
@@ -34,6 +39,8 @@ N_PER_RING = 8
 N_COS = 64
 MIN_RES = 4
 LEVEL_BIAS = -0.5
+COARSE_MIN_ALPHA = 0.15
+COARSE_RES = 32
 
 
 def lobe_samples(alpha: float, rings: int = N_RINGS, per_ring: int = N_PER_RING) -> np.ndarray:
@@ -52,6 +59,14 @@ def lobe_samples(alpha: float, rings: int = N_RINGS, per_ring: int = N_PER_RING)
     return h.reshape(-1, 3).astype(np.float32)
 
 
+def box_down(level: np.ndarray) -> np.ndarray:
+    """(2, R, R, C) -> (2, R/2, R/2, C): solid-angle-weighted means of 2 x 2 texels."""
+    r = level.shape[1]
+    dw = hemi_texel_solid_angles(r)[None, :, :, None]
+    num = (level * dw).reshape(2, r // 2, 2, r // 2, 2, -1).sum((2, 4))
+    return num / dw.reshape(1, r // 2, 2, r // 2, 2, 1).sum((2, 4))
+
+
 def env_pyramid(env_squares: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Solid-angle-weighted 2x2 box mips of (2, R, R, 3) down to MIN_RES, padded and flattened.
 
@@ -68,10 +83,7 @@ def env_pyramid(env_squares: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
         at += p.shape[0]
         if r <= MIN_RES or r % 2:
             break
-        dw = hemi_texel_solid_angles(r)[None, :, :, None]
-        num = (level * dw).reshape(2, r // 2, 2, r // 2, 2, 3).sum((2, 4))
-        den = dw.reshape(1, r // 2, 2, r // 2, 2, 1).sum((2, 4))
-        level = num / den
+        level = box_down(level)
     return (np.concatenate(parts).astype(np.float32), np.asarray(res, np.int32),
             np.asarray(off, np.int32))
 
@@ -143,11 +155,13 @@ class FastIntegrator:
     samples: jnp.ndarray    # (K, N, 3) local half vectors per cluster
     alphas: jnp.ndarray     # (K,)
     albedo: jnp.ndarray     # (K, N_COS) directional albedo of the lobe over cos_o in [0, 1]
+    coarse: EnvTexels       # the COARSE_RES level, for broad lobes
     name: str = "fast"
 
     @property
     def nbytes(self) -> int:
-        return int(self.d_table.nbytes + self.flat.nbytes + self.samples.nbytes)
+        return int(self.d_table.nbytes + self.flat.nbytes + self.samples.nbytes + self.albedo.nbytes
+                   + self.coarse.dirs.nbytes + self.coarse.radiance.nbytes + self.coarse.d_omega.nbytes)
 
     def diffuse(self, n: jnp.ndarray) -> jnp.ndarray:
         """D(n) for unit normals (M, 3) -> (M, 3)."""
@@ -155,10 +169,41 @@ class FastIntegrator:
 
     def specular(self, n: jnp.ndarray, wo: jnp.ndarray, cluster: jnp.ndarray) -> jnp.ndarray:
         """S(n, wo; alpha[cluster]) for (M, 3), (M, 3), (M,) int -> (M, 3); 0 where n.wo <= 0."""
-        return _specular(self.flat, self.res, self.off, self.samples, self.alphas, self.albedo,
-                         jnp.asarray(n, jnp.float32), jnp.asarray(wo, jnp.float32),
-                         jnp.asarray(cluster, jnp.int32))
+        n, wo = np.asarray(n, np.float32), np.asarray(wo, np.float32)
+        cluster = np.asarray(cluster, np.int32)
+        broad = np.asarray(self.alphas)[cluster] >= COARSE_MIN_ALPHA
+        out = np.zeros((len(n), 3), np.float32)
+        l_dw = self.coarse.radiance * self.coarse.d_omega[:, None]
 
+        def coarse(nn, ww, cc):
+            return specular_sum(self.coarse.dirs, l_dw, nn, ww, self.alphas[cc])
+
+        def sampled(nn, ww, cc):
+            return _specular(self.flat, self.res, self.off, self.samples, self.alphas, self.albedo, nn, ww, cc)
+
+        for sel, fn in ((broad, coarse), (~broad, sampled)):
+            if sel.any():
+                out[sel] = _padded(fn, n[sel], wo[sel], cluster[sel])
+        return jnp.asarray(out)
+
+
+
+def _padded(fn, n: np.ndarray, wo: np.ndarray, cluster: np.ndarray) -> np.ndarray:
+    """fn on M queries padded to the next power of two (>= 256): few compiled shapes."""
+    m = len(n)
+    cap = max(256, 1 << (m - 1).bit_length())
+    pad = ((0, cap - m), (0, 0))
+    nn = np.pad(n, pad)
+    nn[m:, 2] = 1.0
+    out = fn(jnp.asarray(nn), jnp.asarray(np.pad(wo, pad)), jnp.asarray(np.pad(cluster, (0, cap - m))))
+    return np.asarray(out)[:m]
+
+
+def _coarse(env_squares: np.ndarray) -> EnvTexels:
+    level = np.asarray(env_squares, np.float64)
+    while level.shape[1] > COARSE_RES:
+        level = box_down(level)
+    return env_texels(level.astype(np.float32))
 
 
 def make_fast(env_squares: np.ndarray, alphas: np.ndarray) -> FastIntegrator:
@@ -168,4 +213,4 @@ def make_fast(env_squares: np.ndarray, alphas: np.ndarray) -> FastIntegrator:
     return FastIntegrator(diffuse_table(env), jnp.asarray(flat),
                           jnp.asarray(res), jnp.asarray(off),
                           jnp.asarray(np.stack([lobe_samples(float(x)) for x in a])), jnp.asarray(a),
-                          jnp.asarray(np.stack([lobe_albedo(float(x), env) for x in a])))
+                          jnp.asarray(np.stack([lobe_albedo(float(x), env) for x in a])), _coarse(env_squares))

@@ -19,7 +19,7 @@ between the four nearest discretised views. Slices are computed only for the clu
 alphas. D uses the table of :mod:`.diffuse_table`, as the paper precomputes D over normals.
 
 Memory: slices K * Rv^2 * Rl^2 * 4 B (16.8 MB per alpha at Rv = 32, Rl = 64), lighting
-2 Rn^2 * k * 16 B (4.2 MB at Rn = 32, k = 128); the paper's 9.1 GB were 500 alphas.
+2 Rn^2 * k * 16 B (16.8 MB at Rn = 32, k = 512); the paper's 9.1 GB were 500 alphas.
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ from .wavelet import haar2d
 NORMAL_RES = 32
 LOCAL_RES = 64
 VIEW_RES = 32
-TOP_K = 128
+TOP_K = 512
 SUBSAMPLE = 4
 
 

@@ -1,0 +1,149 @@
+"""Per-frame cost of the albedo stage at 100,000 points and 640x480, and (--sim) its
+accuracy on a virtual Kinect session for each integrator.
+
+Timing: a 14 cm sphere of N points seen from 0.6 m, a ray-cast depth frame and a GRBG
+frame; one frame of pass 1 (demosaic, calibration, registration, histogram update) and
+one of pass 2 (the same registration plus S for the per-frame sample budget and the
+eq. 8 sums). Medians over repeats.
+
+    .venv/bin/python benchmarks/bench_appearance.py [--points 100000] [--sim] [--sim-frames 120]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+import types
+
+import numpy as np
+
+from appfusion.core.appearance.rho_d import RhoDHistogram
+from appfusion.core.appearance.rho_s import RhoSSums
+from appfusion.core.appearance.stage import _Frames, _specular, run_albedo
+from appfusion.core.frames import Frame
+from appfusion.core.recording.writer import default_meta
+from appfusion.core.session import Settings, StageContext
+from appfusion.core.shading.integrator import make_integrator
+from appfusion.core.shading.procedural_env import office
+
+C = np.array([0.0, 0.0, 0.07])
+R = 0.07
+
+
+def _scene(n_points: int):
+    rng = np.random.default_rng(0)
+    nrm = rng.normal(size=(n_points, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    pts = (C + R * nrm).astype(np.float32)
+    T = np.eye(4)
+    T[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]     # looking along +y, level
+    T[:3, 3] = [0.0, -0.6, 0.07]
+    meta = default_meta(depth_encoding="depth-mm", phases=[{"name": "albedo"}])
+    K = np.asarray(meta["depth"]["K"])
+    v, u = np.mgrid[0:480, 0:640]
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    o = T[:3, :3].T @ (C - T[:3, 3])                     # sphere centre in the camera frame
+    b = d @ o
+    disc = b * b - (o @ o - R * R)
+    t = np.where(disc > 0, b - np.sqrt(np.maximum(disc, 0)), 0.0)
+    depth = np.round(t * d[..., 2] * 1000).astype(np.uint16)
+    rgb = np.full((480, 640), 102, np.uint8)
+    return pts, nrm.astype(np.float32), T, meta, depth, rgb
+
+
+def _median_ms(fn, reps):
+    fn()
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(ts))
+
+
+def bench_frame(n_points: int, reps: int) -> None:
+    pts, nrm, T, meta, depth, rgb = _scene(n_points)
+    src = types.SimpleNamespace(meta=meta)
+    geo = types.SimpleNamespace(points_board=pts, normals_board=nrm, frame_ids=np.array([0]), T_board_depth=T[None])
+    ctx = types.SimpleNamespace(source=src)
+    fr = _Frames(ctx, geo, 0.3)
+    d_fr, c_fr = Frame(0, 0.0, "albedo", "depth", depth), Frame(1, 0.0, "albedo", "rgb", rgb)
+    idx, L, wo, _ = fr.samples(d_fr, c_fr)
+    print(f"points {n_points}, seen in the frame {len(idx)}")
+    hist = RhoDHistogram.empty(n_points)
+    D = np.ones((n_points, 3), np.float32)
+    labels = (np.arange(n_points) % 3).astype(np.int32)
+    t_reg = _median_ms(lambda: fr.samples(d_fr, c_fr), reps)
+    t_hist = _median_ms(lambda: hist.add(idx, L / D[idx]), reps)
+    print(f"registration + calibration per frame: {t_reg:.1f} ms; histogram update: {t_hist:.1f} ms; "
+          f"pass 1 frame: {t_reg + t_hist:.1f} ms; histogram memory {hist.nbytes / 1e6:.1f} MB")
+    integ = make_integrator("fast", office(128), np.float32([0.05, 0.2, 0.5]))
+    sums = RhoSSums.empty(3)
+    for budget in (1024, 4096):
+        sel = np.random.default_rng(0).permutation(len(idx))[:budget]
+        i = idx[sel]
+
+        def step():
+            S = _specular(integ, nrm[i], wo[sel], labels[i], budget)
+            sums.add(labels[i], S, L[sel] - D[i] * 0.5)
+
+        t_s = _median_ms(step, reps)
+        print(f"pass 2, fast, {budget} S samples per frame: S + sums {t_s:.1f} ms; "
+              f"pass 2 frame: {t_reg + t_s:.1f} ms")
+
+
+def bench_sim(frames: int, integrators: list[str], refine: int) -> None:
+    from appfusion.core.simulate.session import VirtualKinect
+    from appfusion.core.sphere_map import equirect_to_squares
+
+    vk = VirtualKinect("three-materials", frames=frames)
+    gt = vk.groundtruth()
+    obj = gt["object"]
+    ids = [i for i, k, s in vk.entries if s == "depth" and vk.shots[k].phase == "albedo"]
+    geo = types.SimpleNamespace(points_board=obj["vertices"].astype(np.float32),
+                                normals_board=obj["normals"].astype(np.float32), frame_ids=np.array(ids),
+                                T_board_depth=np.stack([vk.pose(i) for i in ids]))
+    alpha = np.array([m["alpha"] for m in gt["materials"]], np.float32)
+    rs_true = np.array([m["rho_s"] for m in gt["materials"]], np.float32)
+    refl = types.SimpleNamespace(labels=obj["cluster"].astype(np.int32), alpha=alpha)
+    # The environment in calibrated units (divided by the white marker's radiance), as the
+    # lighting stage would capture it from calibrated frames.
+    white = np.asarray(vk.board.white_rgb) * vk.lighting.diffuse(np.array([0.0, 0.0, 1.0]))
+    env = types.SimpleNamespace(env_squares=(equirect_to_squares(vk.environment, 128) / white).astype(np.float32))
+    print(f"virtual Kinect three-materials, {len(ids)} albedo frames; ground-truth geometry, labels, alpha")
+    print("| integrator | refine | points >=5 | rho_d RMSE R | G | B | rho_s rel err per cluster (max over RGB) | s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name in integrators:
+        for ref in range(refine + 1):
+            ctx = StageContext("albedo", vk, Settings(integrator=name, options={"albedo": {"refine": ref}}),
+                               {"geometry": geo, "reflectance": refl, "environment": env})
+            t = time.perf_counter()
+            g = run_albedo(ctx)
+            try:
+                while True:
+                    next(g)
+            except StopIteration as e:
+                res = e.value
+            m = res.seen_count >= 5
+            rmse = np.sqrt(((res.rho_d[m] - obj["rho_d"][m]) ** 2).mean(0))
+            rel = np.abs(res.rho_s / rs_true - 1).max(1)
+            print(f"| {name} | {ref} | {m.sum()} | {rmse[0]:.4f} | {rmse[1]:.4f} | {rmse[2]:.4f} | "
+                  f"{', '.join(f'{x:.3f}' for x in rel)} | {time.perf_counter() - t:.0f} |", flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--points", type=int, default=100_000)
+    ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--sim", action="store_true")
+    ap.add_argument("--sim-frames", type=int, default=120)
+    ap.add_argument("--integrators", default="fast,haar,exact")
+    ap.add_argument("--refine", type=int, default=0)
+    args = ap.parse_args()
+    bench_frame(args.points, args.reps)
+    if args.sim:
+        bench_sim(args.sim_frames, args.integrators.split(","), args.refine)
+
+
+if __name__ == "__main__":
+    main()
