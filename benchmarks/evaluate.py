@@ -63,7 +63,7 @@ def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, 
         simulate_recording(preset, rec, seed=seed, frames=frames, overwrite=True)
     src = RecordingSource(rec)
     # Evaluation uses the true cluster count, as a user would choose it for the object.
-    materials = src.groundtruth.materials() if src.groundtruth is not None else None
+    materials = src.groundtruth.materials if src.groundtruth is not None else None
     k = len(materials) if materials else 3
     settings = Settings(n_clusters=max(1, k), texture_size=512, seed=seed).validate()
     t0 = time.perf_counter()
