@@ -1,0 +1,165 @@
+"""Write a scan's asset folder into the open Blender file, save it, render a preview.
+
+``write_scan`` builds, all named for the scan and tagged with it: a collection holding
+the mesh object with its material, a preview camera on a turntable and, when the folder
+has ``environment.exr``, a World (assigned to the scene). Re-running first removes only
+what carries the scan's tag. ``build_groundtruth_object`` makes the virtual Kinect's true
+object with its true materials as Principled BSDF, for render comparisons.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from ...core.bake.export import read_obj
+from ...core.bake.roughness_map import F0_BASE, ward_to_principled
+from .camera import framing, look_at_camera, write_turntable
+from .material import write_attribute_material, write_material
+from .mesh import set_point_attribute, write_mesh
+from .tags import remove_scan, tag
+from .world import write_world
+
+
+@dataclass
+class ScanObjects:
+    collection: object
+    mesh: object
+    material: object
+    camera: object
+    turntable: object
+    world: object | None
+
+
+def write_scan(scan: str, asset_dir: str | Path, set_world: bool = True, frames: int = 48) -> ScanObjects:
+    """Build (or rebuild) the scan ``scan`` from ``asset_dir`` (the finalize stage's folder)."""
+    if not scan or not isinstance(scan, str):
+        raise ValueError(f"scan name must be a non-empty string, got {scan!r}")
+    asset_dir = Path(asset_dir)
+    vertices, faces, uv = read_obj(asset_dir / "mesh.obj")
+    remove_scan(scan)
+    coll = tag(bpy.data.collections.new(scan), scan)
+    bpy.context.scene.collection.children.link(coll)
+    obj = write_mesh(f"{scan}", vertices, faces, uv, scan, coll)
+    mat = write_material(f"{scan}_material", asset_dir, scan)
+    obj.data.materials.append(mat)
+    center, radius = _bounds(vertices)
+    cam = look_at_camera(f"{scan}_camera", scan, framing(center, radius), center, collection=coll)
+    pivot = write_turntable(f"{scan}_turntable", scan, cam, center, frames, coll)
+    bpy.context.scene.camera = cam
+    world = None
+    env = asset_dir / "environment.exr"
+    if set_world and env.is_file():
+        world = write_world(f"{scan}_world", env, scan)
+        bpy.context.scene.world = world
+    return ScanObjects(coll, obj, mat, cam, pivot, world)
+
+
+def _bounds(vertices: np.ndarray) -> tuple[np.ndarray, float]:
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    center = 0.5 * (lo + hi)
+    return center, float(np.linalg.norm(vertices - center, axis=1).max())
+
+
+def save_blend(path: str | Path) -> Path:
+    """Save the open file as ``path``: written beside it, then renamed, so a failure (disk
+    full) never leaves a half-written .blend under the final name. Map paths are stored
+    relative to the file."""
+    path = Path(path).resolve()
+    tmp = path.with_name(path.stem + ".tmp.blend")
+    try:
+        bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False,
+                                    relative_remap=True, compress=False)
+        if not tmp.is_file():
+            raise OSError(f"{tmp}: Blender did not write the file")
+        os.replace(tmp, path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        raise OSError(f"{path}: could not save the .blend ({e})") from e
+    return path
+
+
+def configure_cycles(size: tuple[int, int] = (512, 512), samples: int = 64, threads: int = 0) -> None:
+    """Cycles on the CPU, linear Standard view (no tone curve), no denoiser."""
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = int(samples)
+    scene.cycles.use_denoising = False
+    scene.render.resolution_x, scene.render.resolution_y = int(size[0]), int(size[1])
+    scene.render.resolution_percentage = 100
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    if threads:
+        scene.render.threads_mode = "FIXED"
+        scene.render.threads = int(threads)
+
+
+def render_still(path: str | Path, fmt: str = "PNG") -> Path:
+    """Render the scene camera to ``path`` (PNG, or OPEN_EXR 32-bit linear), atomically."""
+    path = Path(path).resolve()
+    scene = bpy.context.scene
+    if scene.camera is None:
+        raise ValueError("render: the scene has no camera")
+    settings = scene.render.image_settings
+    settings.file_format = fmt
+    if fmt == "OPEN_EXR":
+        settings.color_depth = "32"
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    scene.render.filepath = str(tmp)
+    bpy.ops.render.render(write_still=True)
+    os.replace(tmp, path)
+    return path
+
+
+def build_groundtruth_object(name: str, groundtruth_dir: str | Path, scan: str | None = None):
+    """The virtual Kinect's true object (``object.npz`` + ``materials.json``) with its true
+    materials as Principled BSDF, through the same Ward mapping as the scan's material.
+
+    Per-vertex attributes feed the Principled inputs, so no UVs or textures are involved.
+    """
+    gt = Path(groundtruth_dir)
+    scan = scan or name
+    npz, mats = gt / "object.npz", gt / "materials.json"
+    for p in (npz, mats):
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: ground-truth file missing")
+    with np.load(npz) as z:
+        obj_data = {k: z[k] for k in z.files}
+    materials = json.loads(mats.read_text())
+    v, f = obj_data["vertices"], obj_data["faces"]
+    cluster = np.asarray(obj_data["cluster"], np.int64)
+    rho_d = np.asarray(obj_data["rho_d"], np.float64)
+    rough, level, tint, gain = (np.zeros(len(v)), np.zeros(len(v)), np.ones((len(v), 3)), np.ones(len(v)))
+    for k, m in enumerate(materials):
+        sel = cluster == k
+        model = m.get("model")
+        if model == "ward":
+            p = ward_to_principled(np.asarray(obj_data["alpha"])[sel], np.asarray(obj_data["rho_s"])[sel])
+            rough[sel], level[sel], tint[sel], gain[sel] = p.roughness, p.specular_ior_level, p.specular_tint, p.base_color_gain
+        elif model == "principled-ggx":
+            rough[sel] = float(m["roughness"])
+            rs = np.asarray(m.get("rho_s", [F0_BASE] * 3), np.float64)
+            level[sel] = rs.max() / (2.0 * F0_BASE)
+            tint[sel] = rs / rs.max() if rs.max() > 0 else 1.0
+        elif model == "lambertian":
+            rough[sel], level[sel] = 1.0, 0.0
+        else:
+            raise ValueError(f"{mats}: cluster {k} has unknown model {model!r}")
+    remove_scan(scan)
+    obj = write_mesh(name, v, f, None, scan)
+    me = obj.data
+    set_point_attribute(me, "gt_base_color", rho_d * gain[:, None])
+    set_point_attribute(me, "gt_roughness", rough)
+    set_point_attribute(me, "gt_specular_level", level)
+    set_point_attribute(me, "gt_specular_tint", tint)
+    mat = write_attribute_material(f"{name}_material", scan, {
+        "Base Color": "gt_base_color", "Roughness": "gt_roughness",
+        "Specular IOR Level": "gt_specular_level", "Specular Tint": "gt_specular_tint"})
+    me.materials.append(mat)
+    return obj
+
