@@ -58,7 +58,7 @@ def test_write_scan_builds_mesh_material_world(asset_dir):
     bsdf = next(n for n in scan.material.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
     assert bsdf.distribution == "GGX"
     assert scan.material.node_tree.nodes["Material Output"].inputs["Surface"].links[0].from_node == bsdf
-    expect = {"Base Color": ("base_color.exr", "Linear Rec.709"), "Roughness": ("roughness.exr", "Non-Color"),
+    expect = {"Base Color": ("albedo.exr", "Linear Rec.709"), "Roughness": ("roughness.exr", "Non-Color"),
               "Specular IOR Level": ("specular_level.exr", "Non-Color"),
               "Specular Tint": ("specular_tint.exr", "Non-Color")}
     for socket, (file, space) in expect.items():

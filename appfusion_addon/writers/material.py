@@ -1,7 +1,6 @@
 """Principled BSDF materials driven by the asset's EXR maps (blender-addon-notes.md §4).
 
-Image Texture -> Principled BSDF: Base Color <- base_color.exr (ρd with the diffuse
-layering undone; albedo.exr when absent), Roughness <- roughness.exr (mapped Ward α),
+Image Texture -> Principled BSDF: Base Color <- albedo.exr (ρd), Roughness <- roughness.exr (mapped Ward α),
 Specular IOR Level <- specular_level.exr and Specular Tint <- specular_tint.exr (from ρs;
 IOR stays 1.5, see core/bake/roughness_map.py). Colour maps stay Linear Rec.709; data
 maps are Non-Color; every map is sampled at full float precision.
@@ -18,7 +17,7 @@ from .tags import tag
 
 # Principled input socket <- (map names to try in order, is a data map)
 IMAGE_INPUTS = {
-    "Base Color": (("base_color", "albedo"), False),
+    "Base Color": (("albedo",), False),
     "Roughness": (("roughness",), True),
     "Specular IOR Level": (("specular_level",), True),
     "Specular Tint": (("specular_tint",), True),

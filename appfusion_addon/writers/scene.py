@@ -134,13 +134,13 @@ def build_groundtruth_object(name: str, groundtruth_dir: str | Path, scan: str |
     v, f = obj_data["vertices"], obj_data["faces"]
     cluster = np.asarray(obj_data["cluster"], np.int64)
     rho_d = np.asarray(obj_data["rho_d"], np.float64)
-    rough, level, tint, gain = (np.zeros(len(v)), np.zeros(len(v)), np.ones((len(v), 3)), np.ones(len(v)))
+    rough, level, tint = np.zeros(len(v)), np.zeros(len(v)), np.ones((len(v), 3))
     for k, m in enumerate(materials):
         sel = cluster == k
         model = m.get("model")
         if model == "ward":
             p = ward_to_principled(np.asarray(obj_data["alpha"])[sel], np.asarray(obj_data["rho_s"])[sel])
-            rough[sel], level[sel], tint[sel], gain[sel] = p.roughness, p.specular_ior_level, p.specular_tint, p.base_color_gain
+            rough[sel], level[sel], tint[sel] = p.roughness, p.specular_ior_level, p.specular_tint
         elif model == "principled-ggx":
             rough[sel] = float(m["roughness"])
             rs = np.asarray(m.get("rho_s", [F0_BASE] * 3), np.float64)
@@ -153,7 +153,7 @@ def build_groundtruth_object(name: str, groundtruth_dir: str | Path, scan: str |
     remove_scan(scan)
     obj = write_mesh(name, v, f, None, scan)
     me = obj.data
-    set_point_attribute(me, "gt_base_color", rho_d * gain[:, None])
+    set_point_attribute(me, "gt_base_color", rho_d)
     set_point_attribute(me, "gt_roughness", rough)
     set_point_attribute(me, "gt_specular_level", level)
     set_point_attribute(me, "gt_specular_tint", tint)

@@ -21,7 +21,6 @@ MAP_FILES = {
     "alpha": "alpha.exr",                # Ward α
     "clusters": "clusters.exr",          # cluster id (float; -1 outside every chart's reach)
     "coverage": "coverage.exr",          # 1 where ρd was seen, 0 where it was filled
-    "base_color": "base_color.exr",      # Principled Base Color (ρd with the layering undone)
     "specular_level": "specular_level.exr",  # Principled Specular IOR Level
     "specular_tint": "specular_tint.exr",    # Principled Specular Tint
 }

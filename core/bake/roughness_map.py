@@ -1,24 +1,24 @@
-"""Ward (α, ρs) -> Principled BSDF parameters, fitted so the GGX lobe matches the Ward lobe.
+"""Ward (α, ρs) -> Principled BSDF parameters: roughness fitted so the GGX lobe matches Ward's.
 
 The target is the paper's specular term ``ρs · f_ward(α)`` (eq. 1). The model is what
 Cycles 5.0 evaluates for Principled's dielectric specular with ``distribution = 'GGX'``
 (``kernel/svm/closure.h``, ``kernel/closure/bsdf_microfacet.h`` in the bpy wheel):
+GGX D with α_GGX = Roughness², height-correlated Smith G = 1 / (1 + Λ(i) + Λ(o)), and
+the real dielectric Fresnel at the IOR whose F0 is ``0.08 · Specular IOR Level``
+(IOR kept at 1.5) times ``Specular Tint``.
 
-- GGX D with α_GGX = Roughness², height-correlated Smith G = 1 / (1 + Λ(i) + Λ(o));
-- F = the real dielectric Fresnel at the IOR whose F0 is ``f0 = 0.08 · Specular IOR Level``
-  (IOR kept at 1.5), times ``Specular Tint`` at normal incidence;
-- the diffuse layer below scaled by (1 − E_spec(θo)), the specular lobe's albedo.
+- Roughness: for each Ward α (and ρs, since the Fresnel curve's shape depends on F0),
+  the GGX α whose lobe shape matches Ward's best (``_fit_one``). It comes out at
+  0.96–0.99·sqrt(α) for α ≤ 0.1, and 0.9–1.2·sqrt(α) above (more for small ρs).
+- ρs: F0 = ρs (largest channel), i.e. Specular IOR Level = ρs / 0.08, Specular Tint =
+  ρs_rgb / max. Both lobes then peak equally at normal incidence. Fitting F0 to the
+  albedo instead came out at ≈ 0.55 ρs and lost 5–9 dB on highlights.
+- Base Color = ρd, unchanged: Principled scales its diffuse layer by (1 − E_spec), and
+  with F0 = ρs that loss is what its lobe adds back, so the frontal sum matches Ward's.
 
-For each Ward α (and ρs, since the Fresnel curve's shape depends on f0), Roughness makes
-the shapes of the lobes match (reflected light ``f · cos θi`` over light directions,
-normalised per view, compared over the views of a sphere's visible disk), and f0 makes
-their energies match (albedo averaged over that disk); see ``_fit_one``. Integration
-runs over the half vector, on a grid stretched by α, so the sharp lobes of small α are
-resolved as well as the broad ones.
-
-``Base Color = ρd / (1 − Ē)`` undoes the diffuse layering on average (Ē: the GGX lobe's
-albedo averaged over the visible disk), since the Ward model adds its lobe on top of an
-unattenuated Lambertian term. docs/asset.md has the render comparison that chose this.
+docs/asset.md has the render comparison behind each choice. Principled always rises to
+F90 = 1 at grazing angles while Ward's albedo falls as ≈ cos θo, so a sphere's rim is
+brighter in Cycles than in the Ward model whatever the mapping.
 """
 from __future__ import annotations
 
@@ -34,7 +34,6 @@ F0_BASE = ((IOR_BASE - 1.0) / (IOR_BASE + 1.0)) ** 2  # 0.04: Specular IOR Level
 
 # Table axes: the fit is smooth in both, so a coarse log grid and linear interpolation
 # in log space stay well inside the lobe-shape tolerance.
-FRONTAL_COS = 0.5  # views whose albedo f0 is fitted to (see _fit_one)
 ALPHA_GRID = np.geomspace(0.01, 1.0, 17)
 RHO_S_GRID = np.geomspace(0.002, 0.6, 9)
 
@@ -42,14 +41,13 @@ RHO_S_GRID = np.geomspace(0.002, 0.6, 9)
 @dataclass
 class PrincipledParams:
     """Per-input arrays: roughness (...), specular_ior_level (...), ior (scalar),
-    specular_tint (..., 3), f0 (...), base_color_gain (...) (multiply ρd by it)."""
+    specular_tint (..., 3), f0 (...)."""
 
     roughness: np.ndarray
     specular_ior_level: np.ndarray
     ior: float
     specular_tint: np.ndarray
     f0: np.ndarray
-    base_color_gain: np.ndarray
 
 
 # ----------------------------------------------------------------- the two lobes
@@ -136,18 +134,13 @@ def ward_albedo(alpha: float, n_view: int = 12) -> np.ndarray:
 
 # ----------------------------------------------------------------- the fit
 
-def _fit_one(alpha: float, rho_s: float) -> tuple[float, float, float, float]:
-    """(roughness, f0, Ē_spec, shape residual) for one Ward (α, ρs).
+def _fit_one(alpha: float, rho_s: float) -> tuple[float, float]:
+    """(roughness, shape residual) for one Ward (α, ρs), at F0 = ρs.
 
-    Roughness matches the lobe's shape: per view, the distribution of reflected light over
-    light directions, each lobe normalised by its own albedo. A plain least-squares fit of
-    the radiance instead is ruled by the grazing views, where GGX's peak grows as
-    F(θo)/cos θo while Ward's stays flat, and it dims the highlight elsewhere by 10x.
-    f0 then matches the albedo per view, least squares over the frontal views (θo ≤ 60°,
-    three quarters of a sphere's visible disk). Ward's albedo falls as ≈ cos θo while
-    Principled's rises with Fresnel to 1 at grazing (F90 is fixed), so at cos θo = 0.2 the
-    two differ 30x whatever f0 is; fitting over the whole disk, or matching the mean
-    albedo, lets that rim drive f0 to zero and loses the highlight everywhere else.
+    The shapes compared are, per view, the distribution of reflected light over light
+    directions, each lobe normalised by its own albedo, over the views of a sphere's
+    visible disk. A plain least-squares fit of the radiance is ruled instead by the
+    grazing views, where GGX's peak grows as F(θo)/cos θo while Ward's stays flat.
     """
     s = _samples(alpha)
     n_view = int(s.view.max()) + 1
@@ -157,70 +150,50 @@ def _fit_one(alpha: float, rho_s: float) -> tuple[float, float, float, float]:
         return np.bincount(s.view, x * dw, minlength=n_view)
 
     ward = ward_lobe(alpha, s.cos_i, s.cos_o, s.tan2_h) * s.cos_i
-    e_ward = per_view(ward)
-    frontal = np.bincount(s.view, s.cos_o, minlength=n_view) / np.bincount(s.view, minlength=n_view) >= FRONTAL_COS
-    p_ward = ward / e_ward[s.view]
+    p_ward = ward / per_view(ward)[s.view]
+    fresnel = fresnel_dielectric(s.cos_ih, rho_s)
 
-    def ggx(ag: float, f0: float) -> np.ndarray:
-        return (ggx_lobe_no_fresnel(ag, s.cos_i, s.cos_o, s.tan2_h, s.cos_h)
-                * fresnel_dielectric(s.cos_ih, f0) * s.cos_i)
-
-    def shape_error(ag: float, f0: float) -> float:
-        g = ggx(ag, f0)
+    def shape_error(ag: float) -> float:
+        g = ggx_lobe_no_fresnel(ag, s.cos_i, s.cos_o, s.tan2_h, s.cos_h) * fresnel * s.cos_i
         p = g / per_view(g)[s.view]
         return float((s.w_view * dw * (p - p_ward) ** 2).sum())
 
-    def albedo_f0(ag: float) -> float:
-        # Least squares of the per-view albedos over the disk: E_GGX(θo; f0) is affine in f0
-        # at a fixed Fresnel shape, so a secant step per round converges in a few rounds.
-        target = rho_s * e_ward[frontal]
-        f0 = rho_s
-        for _ in range(4):
-            e0, e1 = per_view(ggx(ag, f0))[frontal], per_view(ggx(ag, f0 * 1.01 + 1e-6))[frontal]
-            a = (e1 - e0) / (f0 * 0.01 + 1e-6)
-            b = e0 - a * f0
-            f0 = min(max(float((a * (target - b)).sum() / (a * a).sum()), 1e-7), 0.95)
-        return f0
-
-    f0 = rho_s
-    for _ in range(2):  # the Fresnel curve's shape depends on f0: fit shape, then energy, twice
-        lo, hi = np.log(alpha * 0.3), np.log(min(alpha * 3.0, 1.0))
-        g = (np.sqrt(5.0) - 1.0) / 2.0
-        x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
-        e1, e2 = shape_error(np.exp(x1), f0), shape_error(np.exp(x2), f0)
-        for _ in range(26):
-            if e1 < e2:
-                hi, x2, e2 = x2, x1, e1
-                x1 = hi - g * (hi - lo)
-                e1 = shape_error(np.exp(x1), f0)
-            else:
-                lo, x1, e1 = x1, x2, e2
-                x2 = lo + g * (hi - lo)
-                e2 = shape_error(np.exp(x2), f0)
-        ag = float(np.exp(0.5 * (lo + hi)))
-        f0 = albedo_f0(ag)
-    e_spec = float(per_view(ggx(ag, f0)).mean())
-    resid = np.sqrt(shape_error(ag, f0) / float((s.w_view * dw * p_ward ** 2).sum()))
-    return float(np.sqrt(ag)), f0, e_spec, float(resid)
+    # Golden-section search on log α_GGX around α_Ward.
+    lo, hi = np.log(alpha * 0.3), np.log(min(alpha * 3.0, 1.0))
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+    x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+    e1, e2 = shape_error(np.exp(x1)), shape_error(np.exp(x2))
+    for _ in range(26):
+        if e1 < e2:
+            hi, x2, e2 = x2, x1, e1
+            x1 = hi - g * (hi - lo)
+            e1 = shape_error(np.exp(x1))
+        else:
+            lo, x1, e1 = x1, x2, e2
+            x2 = lo + g * (hi - lo)
+            e2 = shape_error(np.exp(x2))
+    ag = float(np.exp(0.5 * (lo + hi)))
+    resid = np.sqrt(shape_error(ag) / float((s.w_view * dw * p_ward ** 2).sum()))
+    return float(np.sqrt(ag)), float(resid)
 
 
 TABLE_PATH = Path(__file__).with_name("ward_principled_fit.json")
-_TABLE_KEYS = ("roughness", "f0", "e_spec", "residual")
+_TABLE_KEYS = ("roughness", "residual")
 
 
 def compute_fit_table() -> dict[str, np.ndarray]:
-    """The fit over ALPHA_GRID × RHO_S_GRID: roughness, f0, e_spec, residual, each (17, 9).
-    About 20 s; ``python -m appfusion.core.bake.roughness_map`` stores it in TABLE_PATH."""
+    """The fit over ALPHA_GRID × RHO_S_GRID: roughness and residual, each (17, 9).
+    About 10 s; ``python -m appfusion.core.bake.roughness_map`` stores it in TABLE_PATH."""
     out = {k: np.zeros((len(ALPHA_GRID), len(RHO_S_GRID))) for k in _TABLE_KEYS}
     for i, a in enumerate(ALPHA_GRID):
         for j, r in enumerate(RHO_S_GRID):
-            out["roughness"][i, j], out["f0"][i, j], out["e_spec"][i, j], out["residual"][i, j] = _fit_one(a, r)
+            out["roughness"][i, j], out["residual"][i, j] = _fit_one(a, r)
     return out
 
 
 @functools.lru_cache(maxsize=1)
 def fit_table() -> dict[str, np.ndarray]:
-    """The stored fit (computed afresh if the file is missing), plus f0_ratio = f0 / ρs."""
+    """The stored fit (computed afresh if the file is missing)."""
     if TABLE_PATH.is_file():
         raw = json.loads(TABLE_PATH.read_text())
         if not (np.allclose(raw["alpha_grid"], ALPHA_GRID) and np.allclose(raw["rho_s_grid"], RHO_S_GRID)):
@@ -229,7 +202,6 @@ def fit_table() -> dict[str, np.ndarray]:
         out = {k: np.asarray(raw[k], np.float64) for k in _TABLE_KEYS}
     else:
         out = compute_fit_table()
-    out["f0_ratio"] = out["f0"] / RHO_S_GRID[None, :]
     return out
 
 
@@ -262,16 +234,9 @@ def ward_to_principled(alpha, rho_s) -> PrincipledParams:
     rho = rho_rgb.max(axis=-1)
     a = np.broadcast_to(alpha, rho.shape)
     lit = rho > 0
-    rho_q = np.where(lit, rho, RHO_S_GRID[0])
-    rough = _lookup("roughness", a, rho_q)
-    # f0 is nearly proportional to ρs; interpolating the ratio keeps that exact at the grid's ends.
-    f0 = np.where(lit, _lookup("f0_ratio", a, rho_q) * rho, 0.0)
-    e_spec = np.where(lit, _lookup("e_spec", a, rho_q) * rho / rho_q, 0.0)
+    rough = _lookup("roughness", a, np.where(lit, rho, RHO_S_GRID[0]))
     tint = np.where(lit[..., None], rho_rgb / np.where(lit, rho, 1.0)[..., None], 1.0)
-    return PrincipledParams(np.clip(rough, 0.0, 1.0), f0 / (2.0 * F0_BASE), IOR_BASE, tint, f0,
-                            1.0 / np.maximum(1.0 - e_spec, 0.05))
-
-
+    return PrincipledParams(np.clip(rough, 0.0, 1.0), rho / (2.0 * F0_BASE), IOR_BASE, tint, rho)
 
 if __name__ == "__main__":
     table = compute_fit_table()

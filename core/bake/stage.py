@@ -35,8 +35,7 @@ class AssetResult:
     """The asset written to ``output_dir``.
 
     vertices (A, 3) float32, faces (F, 3) int32, uv (A, 2) float32: the atlas mesh as in
-    mesh.obj. Per cluster (K,): ward_alpha, roughness, specular_ior_level, f0,
-    base_color_gain, point_count, fit_residual; specular_tint (K, 3), rho_s (K, 3).
+    mesh.obj. Per cluster (K,): ward_alpha, roughness, specular_ior_level, f0, point_count, fit_residual; specular_tint (K, 3), rho_s (K, 3).
     files: {name: path} of everything written.
     """
 
@@ -50,7 +49,6 @@ class AssetResult:
     specular_ior_level: np.ndarray
     specular_tint: np.ndarray
     f0: np.ndarray
-    base_color_gain: np.ndarray
     point_count: np.ndarray
     fit_residual: np.ndarray
     texture_size: int
@@ -106,7 +104,7 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
             raise ValueError(f"albedo.rho_s: shape {rho_s_k.shape}, expected ({k}, 3) for {k} clusters")
     else:
         ctx.warn("finalize: no albedo result (no RGB frames?): roughness only; "
-                 "no albedo, specular or base-colour maps are written")
+                 "no albedo or specular maps are written")
         rho_d, seen, rho_s_k = None, np.zeros(n, bool), np.zeros((k, 3), np.float32)
     yield Progress(STAGE, 0.02, f"ball pivoting {n} points")
 
@@ -137,8 +135,6 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
         maps["specular"] = bake_vertex_values(tmap, atlas.faces, rho_s_k[lab_v][src])
         maps["specular_level"] = bake_vertex_values(tmap, atlas.faces, params.specular_ior_level[lab_v][src])
         maps["specular_tint"] = bake_vertex_values(tmap, atlas.faces, params.specular_tint[lab_v][src])
-        maps["base_color"] = bake_vertex_values(
-            tmap, atlas.faces, rho_d_v[src] * params.base_color_gain[lab_v][src, None])
     yield Progress(STAGE, 0.85, "writing mesh and maps")
 
     files = write_maps(out, maps)
@@ -156,7 +152,7 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
         "principled": {"roughness": float(params.roughness[c]),
                        "specular_ior_level": float(params.specular_ior_level[c]),
                        "ior": float(params.ior), "specular_tint": [float(x) for x in params.specular_tint[c]],
-                       "f0": float(params.f0[c]), "base_color_gain": float(params.base_color_gain[c])},
+                       "f0": float(params.f0[c])},
     } for c in range(k)]
     files["clusters"] = str(write_json(out / "clusters.json", {"clusters": clusters}))
     yield Progress(STAGE, 1.0, f"asset written to {out}", warnings=list(ctx.warnings))
@@ -164,7 +160,6 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
     return AssetResult(
         str(out), mesh.vertices[src], atlas.faces, atlas.uv, alpha_k, rho_s_k,
         params.roughness.astype(np.float32), params.specular_ior_level.astype(np.float32),
-        params.specular_tint.astype(np.float32), params.f0.astype(np.float32),
-        params.base_color_gain.astype(np.float32), count_k.astype(np.int64), resid_k,
+        params.specular_tint.astype(np.float32), params.f0.astype(np.float32), count_k.astype(np.int64), resid_k,
         size, float(mesh.spacing_m), atlas.n_charts, mesh.n_holes_filled,
         float(seen.mean()) if n else 0.0, alb is not None, files)
