@@ -3,7 +3,10 @@
 One mesh object of loose vertices per scan (``<scan>_preview``) carries two colour
 attributes updated with ``foreach_set``: ``af_preview`` (cluster colour, then rho_d) and
 ``af_coverage`` (red where a point still lacks samples, green once it has enough), so
-the user sees where to point the sensor next. A wire frustum object follows the camera.
+the user sees where to point the sensor next. A geometry-nodes modifier draws the
+vertices as points, and its material shows whichever attribute the panel's view picks.
+A wire frustum object follows the camera; during geometry the fused surface
+(``<scan>_surface``) is refreshed at a low rate.
 """
 from __future__ import annotations
 
@@ -14,13 +17,23 @@ import bpy
 import numpy as np
 
 COVERAGE_TARGET = 5  # samples per point considered enough (the albedo figures use >= 5 views)
-MIN_INTERVAL_S = 0.15  # refresh at most ~6-7 Hz: above the 5 Hz goal, light on the main thread
+MIN_INTERVAL_S = 0.15  # point colours at most ~6-7 Hz: above the 5 Hz goal, light on the main thread
+SURFACE_INTERVAL_S = 2.0  # the fused surface is big: refresh it rarely
+POINT_RADIUS_M = 0.0015
+ATTRS = ("af_preview", "af_coverage")
+NODE_GROUP = "AppFusion Points"
 
 
 def cluster_palette(k: int) -> np.ndarray:
     """k distinct colours, (k, 3) float32 in 0..1."""
     return np.array([colorsys.hsv_to_rgb((i / max(k, 1) + 0.03) % 1.0, 0.75, 0.95) for i in range(k)],
                     np.float32).reshape(-1, 3)
+
+
+def label_colors(labels: np.ndarray, k: int) -> np.ndarray:
+    """(N,) cluster labels -> (N, 3) palette colours."""
+    labels = np.asarray(labels, np.int64)
+    return cluster_palette(k)[np.clip(labels, 0, max(k - 1, 0))]
 
 
 def coverage_colors(counts: np.ndarray, target: int = COVERAGE_TARGET) -> np.ndarray:
@@ -30,37 +43,110 @@ def coverage_colors(counts: np.ndarray, target: int = COVERAGE_TARGET) -> np.nda
     return (1.0 - f) * red + f * green
 
 
-def _rgba(rgb: np.ndarray) -> np.ndarray:
+def rgba(rgb: np.ndarray) -> np.ndarray:
     out = np.ones((len(rgb), 4), np.float32)
     out[:, :3] = np.clip(rgb, 0.0, 1.0)
     return out
 
 
+def _replace_if(obj, stale: bool):
+    if obj is not None and stale:
+        data = obj.data
+        bpy.data.objects.remove(obj)
+        if data is not None and data.users == 0:
+            bpy.data.meshes.remove(data)
+        return None
+    return obj
+
+
+def _points_node_group():
+    ng = bpy.data.node_groups.get(NODE_GROUP)
+    if ng is not None:
+        return ng
+    ng = bpy.data.node_groups.new(NODE_GROUP, "GeometryNodeTree")
+    ng.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    ng.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    gin, gout = ng.nodes.new("NodeGroupInput"), ng.nodes.new("NodeGroupOutput")
+    to_pts = ng.nodes.new("GeometryNodeMeshToPoints")
+    to_pts.inputs["Radius"].default_value = POINT_RADIUS_M
+    ng.links.new(gin.outputs[0], to_pts.inputs["Mesh"])
+    ng.links.new(to_pts.outputs["Points"], gout.inputs[0])
+    return ng
+
+
+def _attribute_material(name: str, attr: str):
+    """An emission-like material that shows colour attribute ``attr`` (viewport and renders)."""
+    mat = bpy.data.materials.get(name)
+    if mat is None:
+        mat = bpy.data.materials.new(name)
+        nt = mat.node_tree
+        bsdf = nt.nodes.get("Principled BSDF")
+        node = nt.nodes.new("ShaderNodeAttribute")
+        node.name = "af_attribute"
+        nt.links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
+        nt.links.new(node.outputs["Color"], bsdf.inputs["Emission Color"])
+        bsdf.inputs["Emission Strength"].default_value = 0.6
+    mat.node_tree.nodes["af_attribute"].attribute_name = attr
+    return mat
+
+
 def ensure_preview(scene, name: str, points_board: np.ndarray):
     """The preview object with one vertex per sample point (re-created if N changed)."""
-    obj = bpy.data.objects.get(name)
     n = len(points_board)
-    if obj is not None and (obj.type != "MESH" or len(obj.data.vertices) != n):
-        mesh = obj.data
-        bpy.data.objects.remove(obj)
-        if mesh.users == 0:
-            bpy.data.meshes.remove(mesh)
-        obj = None
+    obj = bpy.data.objects.get(name)
+    obj = _replace_if(obj, obj is not None and (obj.type != "MESH" or len(obj.data.vertices) != n))
     if obj is None:
         mesh = bpy.data.meshes.new(name)
         mesh.vertices.add(n)
         mesh.vertices.foreach_set("co", np.asarray(points_board, np.float32).ravel())
-        for attr in ("af_preview", "af_coverage"):
+        for attr in ATTRS:
             mesh.color_attributes.new(attr, "FLOAT_COLOR", "POINT")
         mesh.update()
         obj = bpy.data.objects.new(name, mesh)
         scene.collection.objects.link(obj)
+        mod = obj.modifiers.new("AppFusion points", "NODES")
+        mod.node_group = _points_node_group()
+        mesh.materials.append(_attribute_material(f"{name}_material", ATTRS[0]))
+    if obj.name not in scene.collection.all_objects:
+        scene.collection.objects.link(obj)
     return obj
 
 
+def show_attribute(obj, attr: str) -> None:
+    """Point the preview's material and active colour at ``attr`` (af_preview or af_coverage)."""
+    mesh = obj.data
+    if attr in mesh.color_attributes:
+        mesh.color_attributes.active_color = mesh.color_attributes[attr]
+    for mat in mesh.materials:
+        if mat is not None and mat.node_tree and "af_attribute" in mat.node_tree.nodes:
+            mat.node_tree.nodes["af_attribute"].attribute_name = attr
+
+
 def set_colors(obj, attr: str, rgb: np.ndarray) -> None:
-    obj.data.color_attributes[attr].data.foreach_set("color", _rgba(rgb).ravel())
+    obj.data.color_attributes[attr].data.foreach_set("color", rgba(rgb).ravel())
     obj.data.update()
+
+
+def ensure_surface(scene, name: str, vertices: np.ndarray, faces: np.ndarray):
+    """A triangle mesh object (the fused surface, or the mesh painted by hand), rebuilt in place."""
+    obj = bpy.data.objects.get(name)
+    obj = _replace_if(obj, obj is not None and obj.type != "MESH")
+    mesh = obj.data if obj is not None else bpy.data.meshes.new(name)
+    v = np.asarray(vertices, np.float32).reshape(-1, 3)
+    f = np.asarray(faces, np.int32).reshape(-1, 3)
+    if len(mesh.vertices) != len(v) or len(mesh.polygons) != len(f):
+        mesh.clear_geometry()
+        mesh.vertices.add(len(v))
+        mesh.loops.add(3 * len(f))
+        mesh.polygons.add(len(f))
+        mesh.polygons.foreach_set("loop_start", np.arange(0, 3 * len(f), 3, dtype=np.int32))
+        mesh.loops.foreach_set("vertex_index", f.ravel())
+    mesh.vertices.foreach_set("co", v.ravel())
+    mesh.update()
+    if obj is None:
+        obj = bpy.data.objects.new(name, mesh)
+        scene.collection.objects.link(obj)
+    return obj
 
 
 def ensure_frustum(scene, name: str, T_board_cam: np.ndarray, scale_m: float = 0.08):
@@ -78,39 +164,66 @@ def ensure_frustum(scene, name: str, T_board_cam: np.ndarray, scale_m: float = 0
     return obj
 
 
+def payload_colors(preview: dict, n: int, k_hint: int = 0) -> np.ndarray | None:
+    """The per-point colour a payload implies: rho_d (or a shaded colour) once known, else the
+    cluster palette of its labels; None when it has neither for ``n`` points."""
+    for key in ("rho_d", "colors", "colour"):
+        c = preview.get(key)
+        if c is not None and len(c) == n:
+            return np.asarray(c, np.float32)
+    labels = preview.get("labels")
+    if labels is not None and len(labels) == n:
+        labels = np.asarray(labels)
+        k = max(k_hint, int(labels.max()) + 1 if labels.size else 0)
+        return label_colors(labels, k)
+    return None
+
+
 class PreviewState:
-    """Throttles refreshes and remembers what was last shown."""
+    """Throttles refreshes and remembers what was last shown.
+
+    refresh_times: perf_counter() of each point refresh (the panel's and the benchmark's rate).
+    """
 
     def __init__(self):
-        self.last_refresh = 0.0
+        self.last_refresh = -np.inf
+        self.last_surface = -np.inf
         self.refresh_times: list[float] = []
-        self.k = 0
+        self.view = ATTRS[0]
 
     def due(self, now: float | None = None) -> bool:
         now = time.perf_counter() if now is None else now
         return now - self.last_refresh >= MIN_INTERVAL_S
 
     def update(self, scene, scan_name: str, points_board: np.ndarray | None, preview: dict,
-               force: bool = False) -> bool:
-        """Write the payload into Blender; returns True if it refreshed."""
+               coverage: np.ndarray | None = None, k_hint: int = 0, force: bool = False) -> bool:
+        """Write the payload into Blender; returns True if the points refreshed."""
         now = time.perf_counter()
         if not (force or self.due(now)):
             return False
         if "T_board_depth" in preview:
             ensure_frustum(scene, f"{scan_name}_camera", preview["T_board_depth"])
+        if "surface_vertices" in preview and (force or now - self.last_surface >= SURFACE_INTERVAL_S):
+            ensure_surface(scene, f"{scan_name}_surface", preview["surface_vertices"], preview["surface_faces"])
+            self.last_surface = now
         if points_board is not None and len(points_board):
-            obj = None
-            colors = preview.get("rho_d", preview.get("colors"))
-            if colors is None and "labels" in preview:
-                labels = np.asarray(preview["labels"], np.int64)
-                self.k = max(self.k, int(labels.max()) + 1 if labels.size else 0)
-                colors = cluster_palette(self.k)[np.clip(labels, 0, max(self.k - 1, 0))]
-            if colors is not None and len(colors) == len(points_board):
+            n = len(points_board)
+            coverage = preview.get("coverage", coverage)
+            colors = payload_colors(preview, n, k_hint)
+            if colors is not None or (coverage is not None and len(coverage) == n):
                 obj = ensure_preview(scene, f"{scan_name}_preview", points_board)
-                set_colors(obj, "af_preview", np.asarray(colors, np.float32))
-            if "coverage" in preview and len(preview["coverage"]) == len(points_board):
-                obj = obj or ensure_preview(scene, f"{scan_name}_preview", points_board)
-                set_colors(obj, "af_coverage", coverage_colors(preview["coverage"]))
+                if colors is not None:
+                    set_colors(obj, "af_preview", colors)
+                if coverage is not None and len(coverage) == n:
+                    set_colors(obj, "af_coverage", coverage_colors(coverage))
+                show_attribute(obj, self.view)
         self.refresh_times.append(now)
         self.last_refresh = now
         return True
+
+    def rate_hz(self, window_s: float = 3.0) -> float:
+        """Point refreshes per second over the last ``window_s``."""
+        if len(self.refresh_times) < 2:
+            return 0.0
+        t = [x for x in self.refresh_times if self.refresh_times[-1] - x <= window_s]
+        return (len(t) - 1) / max(t[-1] - t[0], 1e-6) if len(t) > 1 else 0.0

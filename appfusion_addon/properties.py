@@ -16,6 +16,12 @@ INTEGRATOR_ITEMS = (
     ("exact", "Exact", "Brute-force sum over the environment (reference, slow)"),
 )
 TEXTURE_ITEMS = tuple((str(s), f"{s}²", f"{s} x {s} texels") for s in (512, 1024, 2048, 4096))
+LED_ITEMS = tuple((n, n.replace("_", " ").title(), f"LED {n.lower()}") for n in (
+    "OFF", "GREEN", "RED", "YELLOW", "BLINK_GREEN", "BLINK_RED_YELLOW"))
+VIEW_ITEMS = (
+    ("af_preview", "Appearance", "Cluster colours, then the diffuse albedo as it converges"),
+    ("af_coverage", "Coverage", "Red where points still lack samples, green once they have enough"),
+)
 STATE_ITEMS = (
     ("PENDING", "Pending", ""), ("RUNNING", "Running", ""), ("DONE", "Done", ""),
     ("SKIPPED", "Skipped", ""), ("CANCELLED", "Cancelled", ""), ("FAILED", "Failed", ""),
@@ -35,6 +41,20 @@ class AppFusionCluster(bpy.types.PropertyGroup):
     count: bpy.props.IntProperty(description="Points in the cluster")
 
 
+class AppFusionWarning(bpy.types.PropertyGroup):
+    stage: bpy.props.StringProperty()
+    text: bpy.props.StringProperty()
+
+
+def _runner_call(name: str):
+    """An update callback forwarding to the runner (imported late: registration stays light)."""
+    def update(self, context):
+        from . import runner
+
+        getattr(runner, name)(context.scene)
+    return update
+
+
 class AppFusionSettings(bpy.types.PropertyGroup):
     source: bpy.props.EnumProperty(name="Source", items=SOURCE_ITEMS, default="VIRTUAL")
     recording_path: bpy.props.StringProperty(name="Recording", subtype="DIR_PATH",
@@ -50,6 +70,24 @@ class AppFusionSettings(bpy.types.PropertyGroup):
     output_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH",
                                          description="Folder for the scan's asset (blank: the data folder)")
     scan_name: bpy.props.StringProperty(name="Scan name", default="AppFusionScan")
+    playback_rate: bpy.props.FloatProperty(
+        name="Playback speed", default=1.0, min=0.0, max=16.0,
+        description="Recordings play back at this multiple of their recorded rate (0: as fast as the stages go)")
+    worker_thread: bpy.props.BoolProperty(
+        name="Stages off the main thread", default=False,
+        description="Run every stage's work in a worker thread (finalize always does); the viewport never "
+                    "waits, even while a stage compiles its kernels")
+    preview_view: bpy.props.EnumProperty(name="View", items=VIEW_ITEMS, default="af_preview",
+                                         update=_runner_call("show_view"))
+    tilt_deg: bpy.props.FloatProperty(name="Tilt (degrees)", default=0.0, min=-27.0, max=27.0,
+                                      description="Kinect motor tilt", update=_runner_call("apply_tilt"))
+    led: bpy.props.EnumProperty(name="LED", items=LED_ITEMS, default="GREEN", update=_runner_call("apply_led"))
+    device_model: bpy.props.StringProperty(name="Model")
+    device_serial: bpy.props.StringProperty(name="Serial")
+    frames_dropped: bpy.props.IntProperty(name="Frames dropped")
+    preview_hz: bpy.props.FloatProperty(name="Preview refresh rate")
+    warnings: bpy.props.CollectionProperty(type=AppFusionWarning)
+    painting: bpy.props.BoolProperty(description="The cluster paint mesh is out for painting")
     active_stage: bpy.props.StringProperty()
     stages: bpy.props.CollectionProperty(type=AppFusionStageStatus)
     clusters: bpy.props.CollectionProperty(type=AppFusionCluster)
@@ -67,12 +105,18 @@ class AppFusionSettings(bpy.types.PropertyGroup):
         return self.stages[STAGES.index(name)]
 
 
-CLASSES = (AppFusionStageStatus, AppFusionCluster, AppFusionSettings)
+CLASSES = (AppFusionStageStatus, AppFusionCluster, AppFusionWarning, AppFusionSettings)
 
 
 def attach():
+    from . import persistence
+
     bpy.types.Scene.appfusion = bpy.props.PointerProperty(type=AppFusionSettings)
+    persistence.attach()
 
 
 def detach():
+    from . import persistence
+
+    persistence.detach()
     del bpy.types.Scene.appfusion

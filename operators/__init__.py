@@ -1,4 +1,4 @@
 """Operator classes: thin wrappers that validate input and call appfusion_addon."""
-from . import check, stage
+from . import check, paint, stage
 
-CLASSES = check.CLASSES + stage.CLASSES
+CLASSES = check.CLASSES + stage.CLASSES + paint.CLASSES

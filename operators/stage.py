@@ -1,4 +1,10 @@
-"""One operator runs any stage (or all of them): modal in the UI, to the end in execute()."""
+"""The stage operators: modal in the UI (ticks of <= 20 ms of main-thread work), to the end in execute().
+
+``appfusion.run_stage`` takes the stage as an enum; ``appfusion.stage_<name>`` (one per
+stage) and ``appfusion.scan_all`` are the panel's buttons. ESC or right-click cancels and
+keeps what was recorded and checkpointed; starting the stage again resumes it. In
+background mode (tests, batch scripts) Blender calls execute(), which runs to the end.
+"""
 import bpy
 
 from ..appfusion_addon import preferences, runner
@@ -6,6 +12,7 @@ from ..core.session import STAGES, StageOrderError
 
 STAGE_ITEMS = tuple((s, s.title(), f"Run the {s} stage") for s in STAGES) + (
     ("ALL", "Scan All", "Run every stage in order"),)
+TIMER_S = 0.02
 
 
 def _open_kw(context):
@@ -14,38 +21,45 @@ def _open_kw(context):
             "device_index": prefs.device_index if prefs else 0}
 
 
-class APPFUSION_OT_run_stage(bpy.types.Operator):
-    """Run an AppFusion stage; ESC or right-click cancels and keeps what was captured"""
+def _redraw(context) -> None:
+    for area in context.screen.areas if context.screen else ():
+        area.tag_redraw()
 
-    bl_idname = "appfusion.run_stage"
-    bl_label = "Run AppFusion Stage"
+
+class StageOperatorBase:
+    """Shared by every stage operator: ``_stages(context)`` says which stages it runs."""
+
     bl_options = {"REGISTER"}
 
-    stage: bpy.props.EnumProperty(items=STAGE_ITEMS, name="Stage")
     budget_ms: bpy.props.FloatProperty(name="Tick budget (ms)", default=20.0, min=1.0, max=1000.0)
 
     _timer = None
     _queue: list
 
-    def _stages(self):
-        return list(STAGES) if self.stage == "ALL" else [self.stage]
+    def _stages(self, context) -> list[str]:
+        raise NotImplementedError
 
     def execute(self, context):
         try:
-            runner.run_to_end(context.scene, self._stages(), **_open_kw(context))
-        except (StageOrderError, ValueError, FileNotFoundError) as e:
+            runner.run_to_end(context.scene, self._stages(context), **_open_kw(context))
+        except (StageOrderError, runner.ScanFailed, ValueError, FileNotFoundError, OSError) as e:
             self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
-        self.report({"INFO"}, f"AppFusion: {self.stage.lower()} finished")
+        self.report({"INFO"}, f"AppFusion: {', '.join(self._stages(context))} finished")
         return {"FINISHED"}
 
     def invoke(self, context, event):
-        live = runner.get_or_open(context.scene, **_open_kw(context))
-        self._queue = [s for s in self._stages() if s not in live.session.done] or [self.stage]
+        try:
+            live = runner.get_or_open(context.scene, **_open_kw(context))
+        except (ValueError, FileNotFoundError, OSError) as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        wanted = self._stages(context)
+        self._queue = [s for s in wanted if s not in live.session.done] or wanted[-1:]
         if not self._next(context):
             return {"CANCELLED"}
         wm = context.window_manager
-        self._timer = wm.event_timer_add(0.03, window=context.window)
+        self._timer = wm.event_timer_add(TIMER_S, window=context.window)
         wm.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
@@ -62,18 +76,27 @@ class APPFUSION_OT_run_stage(bpy.types.Operator):
         if event.type in {"ESC", "RIGHTMOUSE"} and event.value == "PRESS":
             runner.cancel(context.scene)
             self._end(context)
-            self.report({"WARNING"}, "AppFusion: stage cancelled; the recording and its state are kept")
+            self.report({"WARNING"}, "AppFusion: stage cancelled; the recording and its checkpoint are kept")
             return {"CANCELLED"}
         if event.type == "TIMER":
             still = runner.tick(context.scene, self.budget_ms / 1000.0)
-            for area in context.screen.areas if context.screen else ():
-                area.tag_redraw()
+            _redraw(context)
             if not still:
+                err = runner.last_error(context.scene)
+                if err:
+                    self._end(context)
+                    self.report({"ERROR"}, f"AppFusion: {err}")
+                    return {"CANCELLED"}
                 if self._queue and self._next(context):
                     return {"RUNNING_MODAL"}
                 self._end(context)
                 return {"FINISHED"}
         return {"PASS_THROUGH"}
+
+    def cancel(self, context):
+        # Blender ends the operator (file load, window closed): stop the stage, keep its state
+        runner.cancel(context.scene)
+        self._end(context)
 
     def _end(self, context):
         if self._timer is not None:
@@ -81,4 +104,60 @@ class APPFUSION_OT_run_stage(bpy.types.Operator):
             self._timer = None
 
 
-CLASSES = (APPFUSION_OT_run_stage,)
+class APPFUSION_OT_run_stage(StageOperatorBase, bpy.types.Operator):
+    """Run an AppFusion stage; ESC or right-click cancels and keeps what was captured"""
+
+    bl_idname = "appfusion.run_stage"
+    bl_label = "Run AppFusion Stage"
+
+    stage: bpy.props.EnumProperty(items=STAGE_ITEMS, name="Stage")
+
+    def _stages(self, context):
+        return list(STAGES) if self.stage == "ALL" else [self.stage]
+
+
+def _one_stage_operator(stage: str):
+    def stages(self, context):
+        return [stage]
+    return type(f"APPFUSION_OT_stage_{stage}", (StageOperatorBase, bpy.types.Operator), {
+        "__doc__": f"Run the {stage} stage; ESC or right-click cancels and keeps what was captured",
+        "bl_idname": f"appfusion.stage_{stage}", "bl_label": f"AppFusion {stage.title()}", "_stages": stages})
+
+
+STAGE_OPERATORS = {s: _one_stage_operator(s) for s in STAGES}
+
+
+class APPFUSION_OT_scan_all(StageOperatorBase, bpy.types.Operator):
+    """Run every stage that has not finished, in order"""
+
+    bl_idname = "appfusion.scan_all"
+    bl_label = "AppFusion Scan All"
+
+    def _stages(self, context):
+        return list(STAGES)
+
+
+class APPFUSION_OT_cancel_stage(bpy.types.Operator):
+    """Cancel the running stage (as ESC does); its recording and checkpoint are kept"""
+
+    bl_idname = "appfusion.cancel_stage"
+    bl_label = "Cancel AppFusion Stage"
+
+    def execute(self, context):
+        runner.cancel(context.scene)
+        return {"FINISHED"}
+
+
+class APPFUSION_OT_finish_capture(bpy.types.Operator):
+    """Stop capturing: the running stage fuses the frames it has and finishes"""
+
+    bl_idname = "appfusion.finish_capture"
+    bl_label = "Finish Capture"
+
+    def execute(self, context):
+        runner.finish_capture(context.scene)
+        return {"FINISHED"}
+
+
+CLASSES = (APPFUSION_OT_run_stage, *STAGE_OPERATORS.values(), APPFUSION_OT_scan_all,
+           APPFUSION_OT_cancel_stage, APPFUSION_OT_finish_capture)

@@ -66,24 +66,42 @@ class _Layout:
 
 class _Op:
     stage = ""
+    refinalize = True
 
 
-@pytest.mark.parametrize("state", ["PENDING", "RUNNING", "DONE", "CANCELLED", "FAILED"])
-def test_panel_draws_in_every_state(empty_scene, blender, state):
+@pytest.mark.parametrize("source", ["VIRTUAL", "RECORDING", "DEVICE"])
+@pytest.mark.parametrize("state", ["PENDING", "RUNNING", "DONE", "CANCELLED", "FAILED", "SKIPPED"])
+def test_panel_draws_in_every_state(empty_scene, blender, state, source):
+    from appfusion.core.session import STAGES
     from appfusion.panels.main import VIEW3D_PT_appfusion
 
     props = empty_scene.appfusion
+    props.source = source
     props.stage("geometry").state = state
     props.stage("geometry").fraction = 0.4
+    props.active_stage = "geometry" if state == "RUNNING" else ""
+    props.painting = state == "DONE"
+    props.fps, props.samples, props.frames_dropped = (29.5, 1200, 3) if state == "RUNNING" else (0, 0, 0)
     c = props.clusters.add()
     c.alpha, c.count = 0.2, 10
-    props.warning = "markers not seen" if state == "FAILED" else ""
+    if state == "FAILED":
+        w = props.warnings.add()
+        w.stage, w.text = "geometry", "markers not seen"
     log = []
     panel = type("P", (), {"layout": _Layout(log)})()
     VIEW3D_PT_appfusion.draw(panel, blender.context)
+    ops = [a[0] for n, a, _ in log if n == "operator"]
+    assert [f"appfusion.stage_{s}" for s in STAGES] == ops[:6] and "appfusion.scan_all" in ops
+    assert ("appfusion.cancel_stage" in ops) == (state == "RUNNING")
+    assert ("appfusion.apply_painted_clusters" in ops) == (state == "DONE")
     names = [n for n, _, _ in log]
-    assert names.count("operator") == 7
-    assert ("progress" in names) == (state in {"RUNNING", "DONE", "CANCELLED"})
+    assert ("progress" in names) == (state in {"RUNNING", "DONE", "CANCELLED", "FAILED"})
+    labels = [kw.get("text", "") for n, _, kw in log if n == "label"]
+    assert ("markers not seen" in labels) == (state == "FAILED")
+    props_drawn = [a[1] for n, a, _ in log if n == "prop"]
+    assert {"n_clusters", "n_points", "integrator", "texture_size"} <= set(props_drawn)
+    if source == "DEVICE":
+        assert {"tilt_deg", "led"} <= set(props_drawn)
 
 
 def test_check_dependencies_operator(blender):
