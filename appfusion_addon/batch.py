@@ -130,22 +130,39 @@ def build_report(sess: Session, src, missing: dict, failed: str | None, total_s:
     return report_mod.build(sess, src, missing=missing, failed=failed, total_s=total_s)
 
 
-def _write_blender(sess: Session, output: Path, report: dict, render: bool, log) -> dict:
-    """Build scene.blend (and render.png) from the finalize stage's files, when bpy is here."""
+def scan_name_for(output: Path) -> str:
+    """The name the scan's Blender data carries: the output folder's, made identifier-safe."""
+    name = "".join(c if c.isalnum() or c in "_-" else "_" for c in output.name).strip("_")
+    return name or "AppFusionScan"
+
+
+def _write_blender(sess: Session, output: Path, report: dict, render: bool, log,
+                   fresh_file: bool = True) -> dict:
+    """Build scene.blend (and render.png) from the finalize stage's folder, when bpy is here."""
     if sess.results.get("finalize") is None:
         return {}
     try:
-        import bpy  # noqa: F401
+        import bpy
     except ImportError:
         log("[scan] bpy is not available: scene.blend and render.png are not written")
         return {"blend": None}
     from .writers import scene as scene_writer
 
     t0 = time.perf_counter()
-    out = scene_writer.write_scan_folder(output, sess.results["finalize"], render=render,
-                                         environment=sess.results.get("environment"))
-    log(f"[scan] wrote {output / 'scene.blend'}" + (" and render.png" if render else ""))
-    return {"blender_s": time.perf_counter() - t0, **(out or {})}
+    if fresh_file:
+        bpy.ops.wm.read_homefile(use_empty=True)
+    if sess.results.get("environment") is None:
+        log("[scan] no environment phase: the World is left as it is")
+    scan_name = scan_name_for(output)
+    scene_writer.write_scan(scan_name, output, set_world=sess.results.get("environment") is not None)
+    blend = scene_writer.save_blend(output / "scene.blend")
+    out = {"blend": str(blend), "scan_name": scan_name}
+    if render:
+        scene_writer.configure_cycles((512, 512), samples=32)
+        out["render"] = str(scene_writer.render_still(output / "render.png"))
+    out["blender_s"] = time.perf_counter() - t0
+    log(f"[scan] wrote {blend}" + (" and render.png" if render else ""))
+    return out
 
 
 def demo(out: str | Path, frames: int | None = None, settings: Settings | None = None,

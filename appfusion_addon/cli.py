@@ -31,7 +31,7 @@ def _add_settings_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--points", type=_positive_int("--points", 1_000, 2_000_000), default=100_000,
                    help="sample points on the object (default 100000)")
     p.add_argument("--clusters", type=_positive_int("--clusters", 1, 16), default=None,
-                   help="specular clusters (default: the recording's, else 3)")
+                   help="specular clusters (default 3)")
     p.add_argument("--integrator", choices=("fast", "haar", "exact"), default="fast")
     p.add_argument("--texture-size", type=int, choices=(256, 512, 1024, 2048, 4096), default=2048)
     p.add_argument("--seed", type=_positive_int("--seed", 0, 2**31 - 1), default=0)
@@ -125,7 +125,7 @@ def _cmd_scan(args) -> int:
 
     stages = [s.strip() for s in args.stages.split(",")] if args.stages else None
     report = batch.scan(args.input, args.output, stages=stages, settings=_settings(args),
-                        clusters_from_recording=args.clusters is None, force=args.force,
+                        force=args.force,
                         render=not args.no_render)
     return 0 if report.get("ok") else 1
 
