@@ -35,7 +35,7 @@ def _scene(n_points: int):
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     pts = (C + R * nrm).astype(np.float32)
     T = np.eye(4)
-    T[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]     # looking along +y, level
+    T[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]     # columns x, y, z: looking along +y, level
     T[:3, 3] = [0.0, -0.6, 0.07]
     meta = default_meta(depth_encoding="depth-mm", phases=[{"name": "albedo"}])
     K = np.asarray(meta["depth"]["K"])
@@ -46,7 +46,7 @@ def _scene(n_points: int):
     b = d @ o
     disc = b * b - (o @ o - R * R)
     t = np.where(disc > 0, b - np.sqrt(np.maximum(disc, 0)), 0.0)
-    depth = np.round(t * d[..., 2] * 1000).astype(np.uint16)
+    depth = np.round(np.clip(t, 0, None) * d[..., 2] * 1000).astype(np.uint16)
     rgb = np.full((480, 640), 102, np.uint8)
     return pts, nrm.astype(np.float32), T, meta, depth, rgb
 
@@ -92,7 +92,7 @@ def bench_frame(n_points: int, reps: int) -> None:
               f"pass 2 frame: {t_reg + t_s:.1f} ms")
 
 
-def bench_sim(frames: int, integrators: list[str], refine: int) -> None:
+def bench_sim(frames: int, integrators: list[str], refine: int, percentile: float) -> None:
     from appfusion.core.simulate.session import VirtualKinect
     from appfusion.core.sphere_map import equirect_to_squares
 
@@ -111,11 +111,12 @@ def bench_sim(frames: int, integrators: list[str], refine: int) -> None:
     white = np.asarray(vk.board.white_rgb) * vk.lighting.diffuse(np.array([0.0, 0.0, 1.0]))
     env = types.SimpleNamespace(env_squares=(equirect_to_squares(vk.environment, 128) / white).astype(np.float32))
     print(f"virtual Kinect three-materials, {len(ids)} albedo frames; ground-truth geometry, labels, alpha")
+    print(f"rho_d percentile {percentile}")
     print("| integrator | refine | points >=5 | rho_d RMSE R | G | B | rho_s rel err per cluster (max over RGB) | s |")
     print("|---|---|---|---|---|---|---|---|")
     for name in integrators:
         for ref in range(refine + 1):
-            ctx = StageContext("albedo", vk, Settings(integrator=name, options={"albedo": {"refine": ref}}),
+            ctx = StageContext("albedo", vk, Settings(integrator=name, options={"albedo": {"refine": ref, "percentile": percentile}}),
                                {"geometry": geo, "reflectance": refl, "environment": env})
             t = time.perf_counter()
             g = run_albedo(ctx)
@@ -139,10 +140,11 @@ def main() -> None:
     ap.add_argument("--sim-frames", type=int, default=120)
     ap.add_argument("--integrators", default="fast,haar,exact")
     ap.add_argument("--refine", type=int, default=0)
+    ap.add_argument("--percentile", type=float, default=0.1)
     args = ap.parse_args()
     bench_frame(args.points, args.reps)
     if args.sim:
-        bench_sim(args.sim_frames, args.integrators.split(","), args.refine)
+        bench_sim(args.sim_frames, args.integrators.split(","), args.refine, args.percentile)
 
 
 if __name__ == "__main__":

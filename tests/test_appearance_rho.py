@@ -31,7 +31,7 @@ def test_percentile_ignores_a_few_highlights_and_outliers():
 
 def test_bins_cover_range_and_reject_duplicates():
     assert ratio_bin(np.array([0.0, 1e-9, 1.0, 100.0])).tolist() == [0, 0, ratio_bin(np.array(1.0)), N_BINS - 1]
-    with pytest.raises(ValueError, match="unique"):
+    with pytest.raises(ValueError, match="ascending"):
         RhoDHistogram.empty(2).add(np.array([1, 1]), np.ones((2, 3)))
 
 

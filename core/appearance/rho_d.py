@@ -12,7 +12,7 @@ ratios outside clamped into the end bins (a ratio above 2 is a highlight, never 
 Counts saturate at 65535 samples per point.
 
 Updates are numpy in place: a point appears at most once per frame (registration
-returns unique indices), so a fancy-indexed += has no collisions and costs O(M).
+returns ascending unique indices), so a fancy-indexed += has no collisions and costs O(M).
 """
 from __future__ import annotations
 
@@ -42,8 +42,9 @@ class RhoDHistogram:
 
     def add(self, idx: np.ndarray, ratio: np.ndarray) -> None:
         """idx (M,) unique point indices, ratio (M, 3) L / D (finite, >= 0)."""
-        if len(np.unique(idx)) != len(idx):
-            raise ValueError("RhoDHistogram.add: point indices must be unique within a frame")
+        if len(idx) > 1 and not np.all(np.diff(idx) > 0):
+            raise ValueError("RhoDHistogram.add: point indices must be ascending and unique within a frame "
+                             "(as project_visible returns them)")
         b = ratio_bin(ratio)
         flat = self.counts.reshape(-1)
         fi = (idx[:, None] * 3 + np.arange(3)) * N_BINS + b

@@ -10,8 +10,9 @@ Per frame in pass 2 at most ``rho_s_samples`` (default 4096) visible points, dra
 random with the frame index as seed, are evaluated, so the integrator's cost per frame
 is fixed; eq. 8's sums stay unbiased. D is evaluated once per point.
 
-Options (``Settings.options["albedo"]``): rho_s_samples, refine, min_cos (grazing
-samples rejected, default 0.3), checkpoint_every (frames, default 20).
+Options (``Settings.options["albedo"]``): rho_s_samples, refine, percentile (default
+0.1, the paper's), min_cos (grazing samples rejected, default 0.3), checkpoint_every
+(frames, default 20).
 """
 from __future__ import annotations
 
@@ -116,6 +117,9 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     opt = lambda k, d: ctx.settings.option(STAGE, k, d)  # noqa: E731
     budget = int(opt("rho_s_samples", 4096))
     refine = int(opt("refine", 0))
+    q = float(opt("percentile", 0.1))
+    if not 0.0 < q < 1.0:
+        raise ValueError(f"albedo option percentile={q}: must be between 0 and 1")
     every = int(opt("checkpoint_every", 20))
     labels = np.asarray(refl.labels, np.int32)
     alpha = np.asarray(refl.alpha, np.float32)
@@ -179,7 +183,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
             preview = {}
             if state["done_in_pass"] % 10 == 0:
                 if kind == "rho_d":
-                    r, _ = hist.percentile()
+                    r, _ = hist.percentile(q)
                     preview = {"rho_d": r, "colour": np.clip(r * D, 0, None).astype(np.float32)}
                 else:
                     rs, _, _ = sums.solve()
@@ -190,7 +194,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
             yield Progress(STAGE, min(frac, 1.0), f"{kind} pass {state['pass'] + 1}/{len(passes)}: "
                            f"frame {state['done_in_pass']}/{n_total}", preview)
         if kind == "rho_d":
-            rho_d, seen = hist.percentile()
+            rho_d, seen = hist.percentile(q)
         else:
             rho_s, _, _ = sums.solve()
         state["pass"] += 1
