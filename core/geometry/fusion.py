@@ -1,0 +1,178 @@
+"""KinectFusion on open3d's tensor pipeline (§4.1): track, integrate, extract.
+
+The model is a TSDF in an open3d ``VoxelBlockGrid``. Each new depth frame is tracked
+frame-to-model: the model is ray-cast from the last pose, and the frame is aligned to
+that prediction by projective point-to-plane ICP over a depth pyramid (``icp.py``). A frame whose alignment is singular, fits
+too few pixels, leaves a large residual or jumps implausibly far counts as lost: it is
+not integrated, and the next frames are tried again from the last good pose (or from a
+pose the caller supplies, e.g. from the markers) until tracking locks on again.
+
+Poses are ``T_world_cam`` (camera coordinates -> world); open3d wants the inverse, its
+"extrinsic". The world is whatever frame the first pose is given in (the board frame
+when the markers are seen).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .icp import icp_point_to_plane
+
+
+@dataclass
+class FusionParams:
+    """Volume and tracking settings. Defaults suit a tabletop object at 0.4-1 m."""
+
+    voxel_m: float = 0.003
+    trunc_voxels: float = 4.0          # truncation distance in voxels
+    block_resolution: int = 8
+    block_count: int = 60_000
+    depth_min_m: float = 0.2
+    depth_max_m: float = 1.2
+    # Gauss-Newton steps per pyramid level, finest level first.
+    iterations: tuple[int, ...] = (4, 4, 6)
+    track_scale: int = 2               # track (and ray-cast) on depth subsampled by this
+    outlier_m: float = 0.04            # correspondences farther apart are ignored
+    huber_m: float = 0.01
+    max_cond: float = 1e6              # lost above this condition number of the 6x6 system
+    min_fitness: float = 0.25          # lost below this inlier fraction of valid pixels
+    max_rmse_m: float = 0.02           # lost above this inlier residual
+    max_step_m: float = 0.10           # lost if one frame moves farther than this ...
+    max_step_deg: float = 20.0         # ... or turns more than this
+    weight_threshold: float = 3.0      # observations a voxel needs to be ray-cast / extracted
+
+
+@dataclass
+class TrackResult:
+    ok: bool
+    T_world_cam: np.ndarray            # (4, 4): the new pose, or the last good one when lost
+    fitness: float
+    rmse_m: float
+    reason: str = ""
+
+
+def _rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+class KinectFusion:
+    """One TSDF model and the camera tracked against it.
+
+    K: (3, 3) depth intrinsics; shape: (H, W) of the depth frames.
+    """
+
+    def __init__(self, K: np.ndarray, shape: tuple[int, int], params: FusionParams | None = None,
+                 T_world_cam0: np.ndarray | None = None):
+        import open3d as o3d
+        import open3d.core as o3c
+
+        self._o3d, self._o3c = o3d, o3c
+        self.p = params or FusionParams()
+        self.K = np.asarray(K, np.float64)
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.dev = o3c.Device("CPU:0")
+        self.vbg = o3d.t.geometry.VoxelBlockGrid(
+            ("tsdf", "weight"), (o3c.float32, o3c.float32), ((1), (1)),
+            self.p.voxel_m, self.p.block_resolution, self.p.block_count, self.dev)
+        self.T_world_cam = np.eye(4) if T_world_cam0 is None else np.asarray(T_world_cam0, np.float64).copy()
+        self.n_integrated = 0
+        self._blocks = None            # block coordinates touched so far (ray-cast domain)
+        self._Kt = o3c.Tensor(self.K, o3c.float64)
+
+    # ------------------------------------------------------------ helpers
+
+    def _image(self, depth_m: np.ndarray):
+        return self._o3d.t.geometry.Image(self._o3c.Tensor(np.ascontiguousarray(depth_m, np.float32)))
+
+    def _extrinsic(self, T_world_cam: np.ndarray):
+        return self._o3c.Tensor(np.linalg.inv(T_world_cam), self._o3c.float64)
+
+    def _check_depth(self, depth_m: np.ndarray) -> np.ndarray:
+        d = np.asarray(depth_m, np.float32)
+        if d.shape != self.shape:
+            raise ValueError(f"depth frame is {d.shape}, the fusion volume was set up for {self.shape}")
+        return d
+
+    def raycast(self, T_world_cam: np.ndarray, K: np.ndarray | None = None,
+                shape: tuple[int, int] | None = None) -> np.ndarray:
+        """The model's depth seen from a pose, (H, W) float32 metres (0 = nothing)."""
+        K = self.K if K is None else np.asarray(K, np.float64)
+        h, w = shape or self.shape
+        if self._blocks is None:
+            return np.zeros((h, w), np.float32)
+        wt = min(self.p.weight_threshold, self.n_integrated - 0.5)
+        res = self.vbg.ray_cast(self._blocks, self._o3c.Tensor(K, self._o3c.float64),
+                                self._extrinsic(T_world_cam), w, h,
+                                ["depth", "index", "interp_ratio", "mask"], 1.0,
+                                self.p.depth_min_m, self.p.depth_max_m, wt, self.p.trunc_voxels, 8)
+        depth = res["depth"].numpy()[..., 0]
+        # open3d places the crossing between nearest-voxel samples, up to a voxel off
+        # (biased toward the camera); one step on the trilinear TSDF there (a projective
+        # distance, so along z) puts the depth on the model's zero level.
+        tsdf = self.vbg.attribute("tsdf").reshape((-1,)).numpy()
+        wts = res["interp_ratio"].numpy() * res["mask"].numpy()
+        sdf = (tsdf[res["index"].numpy()] * wts).sum(-1) / np.maximum(wts.sum(-1), 1e-9)
+        return np.where(depth > 0, depth + sdf * (self.p.trunc_voxels * self.p.voxel_m), 0).astype(np.float32)
+
+    # ------------------------------------------------------------ tracking
+
+    def track(self, depth_m: np.ndarray, T_guess: np.ndarray | None = None) -> TrackResult:
+        """Align a depth frame (H, W) float32 metres to the model, starting from the last pose
+        (or ``T_guess``). Updates the current pose only when tracking succeeds."""
+        d = self._check_depth(depth_m)
+        T_prev = self.T_world_cam if T_guess is None else np.asarray(T_guess, np.float64)
+        if self.n_integrated == 0:
+            return TrackResult(True, T_prev.copy(), 1.0, 0.0)
+        s = self.p.track_scale
+        Ks = self.K.copy()
+        Ks[:2] /= s   # pixel i of the subsampled grid is pixel s*i of the full one
+        model_depth = self.raycast(T_prev, Ks, (self.shape[0] // s, self.shape[1] // s))
+        if (model_depth > 0).mean() < 0.01:
+            return TrackResult(False, self.T_world_cam.copy(), 0.0, np.inf,
+                               "the model is not in view from the last pose")
+        fit = icp_point_to_plane(d[::s, ::s], model_depth, Ks, np.eye(4), self.p.iterations,
+                                 self.p.outlier_m, self.p.huber_m)
+        T_rel, fitness, rmse = fit["T"], fit["fitness"], fit["rmse_m"]
+        if not np.isfinite(T_rel).all() or fit["cond"] > self.p.max_cond:
+            return TrackResult(False, self.T_world_cam.copy(), fitness, rmse,
+                               f"singular alignment (condition {fit['cond']:.1e}): too little "
+                               "structure or overlap in view")
+        T_new = T_prev @ T_rel
+        step_m = float(np.linalg.norm(T_rel[:3, 3]))
+        step_deg = _rotation_deg(T_rel[:3, :3])
+        reason = ""
+        if fitness < self.p.min_fitness:
+            reason = f"only {fitness:.0%} of the pixels fit the model"
+        elif rmse > self.p.max_rmse_m:
+            reason = f"residual {rmse * 1000:.1f} mm is too large"
+        elif step_m > self.p.max_step_m or step_deg > self.p.max_step_deg:
+            reason = f"implausible jump of {step_m * 100:.1f} cm / {step_deg:.1f} deg in one frame"
+        if reason:
+            return TrackResult(False, self.T_world_cam.copy(), fitness, rmse, reason)
+        self.T_world_cam = T_new
+        return TrackResult(True, T_new.copy(), fitness, rmse)
+
+    # ------------------------------------------------------------ integration
+
+    def integrate(self, depth_m: np.ndarray, T_world_cam: np.ndarray | None = None) -> None:
+        """Fuse a depth frame (H, W) float32 metres seen from ``T_world_cam`` (default: current pose)."""
+        d = self._image(self._check_depth(depth_m))
+        ext = self._extrinsic(self.T_world_cam if T_world_cam is None else T_world_cam)
+        blocks = self.vbg.compute_unique_block_coordinates(
+            d, self._Kt, ext, 1.0, self.p.depth_max_m, self.p.trunc_voxels)
+        self.vbg.integrate(blocks, d, self._Kt, ext, 1.0, self.p.depth_max_m, self.p.trunc_voxels)
+        hm = self.vbg.hashmap()
+        # key_tensor() is the whole buffer; only the active entries are blocks.
+        self._blocks = hm.key_tensor()[hm.active_buf_indices().to(self._o3c.int64)]
+        self.n_integrated += 1
+
+    def extract_mesh(self, weight_threshold: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Marching-cubes surface in world coordinates: vertices (V, 3) float32, faces (F, 3) int32."""
+        if self.n_integrated == 0:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+        wt = self.p.weight_threshold if weight_threshold is None else weight_threshold
+        mesh = self.vbg.extract_triangle_mesh(min(wt, self.n_integrated - 0.5))
+        v = mesh.vertex.positions.numpy().astype(np.float32)
+        f = mesh.triangle.indices.numpy().astype(np.int32)
+        return v, f

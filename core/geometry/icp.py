@@ -1,0 +1,141 @@
+"""Projective point-to-plane ICP (KinectFusion's tracker) as jitted jax kernels.
+
+Each source pixel's 3-D point is moved by the current estimate, projected into the
+target (the model ray-cast from the previous pose) and paired with the target point at
+that pixel; the Gauss-Newton step minimises the Huber-weighted distances to the target
+tangent planes. open3d's own point-to-plane kernel was tried first: in 0.20 its normal
+maps are not unit length and its steps stall millimetres from the answer on a board
+scene, so the tracker is written out here, where it can be tested.
+
+Shapes are static per pyramid level, so each level compiles once per scan.
+"""
+from __future__ import annotations
+
+from functools import partial
+
+import numpy as np
+
+
+def vertex_map(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Depth (H, W) metres -> camera points (H, W, 3) float32 (z = 0 where no reading)."""
+    h, w = depth_m.shape
+    u = (np.arange(w, dtype=np.float32) - np.float32(K[0, 2])) / np.float32(K[0, 0])
+    v = (np.arange(h, dtype=np.float32) - np.float32(K[1, 2])) / np.float32(K[1, 1])
+    d = np.asarray(depth_m, np.float32)
+    return np.stack([d * u[None, :], d * v[:, None], d], -1)
+
+
+def normal_map(vmap: np.ndarray, step: int = 2, max_jump_m: float = 0.03) -> np.ndarray:
+    """Unit normals (H, W, 3) float32 from central differences ``step`` pixels wide, facing the camera.
+
+    A ray-cast TSDF is rippled at the voxel scale; differences over 2 pixels each side
+    keep the normals within about a degree on a plane (1-pixel differences or the
+    TSDF's own gradient are several degrees off, enough to hold a sliding camera back).
+    Pixels whose stencil meets a missing reading or a jump above ``max_jump_m`` get 0.
+    """
+    V = np.asarray(vmap, np.float32)
+    k = int(step)
+    dx = np.zeros_like(V)
+    dy = np.zeros_like(V)
+    dx[:, k:-k] = V[:, 2 * k:] - V[:, :-2 * k]
+    dy[k:-k] = V[2 * k:] - V[:-2 * k]
+    n = np.cross(dx, dy)
+    nn = np.linalg.norm(n, axis=-1)
+    z = V[..., 2]
+    ok = (z > 0) & (nn > 0)
+    ok[:, k:-k] &= (z[:, 2 * k:] > 0) & (z[:, :-2 * k] > 0)
+    ok[k:-k] &= (z[2 * k:] > 0) & (z[:-2 * k] > 0)
+    ok[:, :k] = ok[:, -k:] = False
+    ok[:k] = ok[-k:] = False
+    ok &= (np.abs(dx[..., 2]) < max_jump_m) & (np.abs(dy[..., 2]) < max_jump_m)
+    n = n / np.where(nn > 0, nn, 1)[..., None]
+    n *= np.where((n * V).sum(-1) > 0, -1.0, 1.0)[..., None].astype(np.float32)
+    return np.where(ok[..., None], n, 0).astype(np.float32)
+
+
+def _so3_exp(w):
+    import jax.numpy as jnp
+
+    th2 = jnp.dot(w, w)
+    th = jnp.sqrt(th2 + 1e-30)
+    W = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]], w.dtype)
+    a = jnp.where(th2 > 1e-12, jnp.sin(th) / th, 1.0 - th2 / 6.0)
+    b = jnp.where(th2 > 1e-12, (1.0 - jnp.cos(th)) / (th2 + 1e-30), 0.5 - th2 / 24.0)
+    return jnp.eye(3, dtype=w.dtype) + a * W + b * (W @ W)
+
+
+@partial(__import__("jax").jit, static_argnames=("n_iter",))
+def _icp_level(src, tgt_v, tgt_n, K, T0, n_iter: int, outlier_m, huber_m):
+    import jax
+    import jax.numpy as jnp
+
+    h, w = tgt_v.shape[:2]
+    tv = tgt_v.reshape(-1, 3)
+    tn = tgt_n.reshape(-1, 3)
+    valid_src = src[:, 2] > 0
+
+    def normal_eqs(T):
+        P = src @ T[:3, :3].T + T[:3, 3]
+        z = jnp.where(P[:, 2] > 1e-6, P[:, 2], 1.0)
+        u = jnp.floor(K[0, 0] * P[:, 0] / z + K[0, 2] + 0.5).astype(jnp.int32)
+        v = jnp.floor(K[1, 1] * P[:, 1] / z + K[1, 2] + 0.5).astype(jnp.int32)
+        inside = valid_src & (P[:, 2] > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        idx = jnp.where(inside, v * w + u, 0)
+        q, n = tv[idx], tn[idx]
+        ok = inside & (q[:, 2] > 0) & (jnp.abs(n).sum(1) > 0)
+        r = ((P - q) * n).sum(1)
+        ok &= jnp.sqrt(((P - q) ** 2).sum(1)) < outlier_m
+        ar = jnp.abs(r)
+        wt = jnp.where(ok, jnp.where(ar < huber_m, 1.0, huber_m / jnp.maximum(ar, 1e-12)), 0.0)
+        J = jnp.concatenate([jnp.cross(P, n), n], 1)
+        Jw = J * wt[:, None]
+        A = Jw.T @ J
+        b = Jw.T @ r
+        return A, b, ok.sum(), (wt * r * r).sum(), wt.sum()
+
+    def step(_, T):
+        A, b, *_ = normal_eqs(T)
+        x = jnp.linalg.solve(A + 1e-9 * jnp.eye(6, dtype=A.dtype), -b)
+        D = jnp.eye(4, dtype=T.dtype)
+        D = D.at[:3, :3].set(_so3_exp(x[:3])).at[:3, 3].set(x[3:])
+        return D @ T
+
+    T = jax.lax.fori_loop(0, n_iter, step, T0)
+    A, b, count, wsse, wsum = normal_eqs(T)
+    return T, A, count, wsse, wsum
+
+
+def icp_point_to_plane(src_depth: np.ndarray, tgt_depth: np.ndarray, K: np.ndarray,
+                       T_init: np.ndarray, iterations: tuple[int, ...],
+                       outlier_m: float = 0.04, huber_m: float = 0.01) -> dict:
+    """Align a depth frame to a predicted one, coarse to fine.
+
+    src_depth, tgt_depth: (H, W) metres on the same grid with intrinsics K (3, 3).
+    T_init: (4, 4) initial T_tgt_src. iterations: Gauss-Newton steps per level, finest
+    first (a level of k is the image subsampled by 2^k).
+
+    Returns {"T" (4, 4) T_tgt_src, "fitness" (paired / valid source pixels, finest level),
+    "rmse_m", "cond" (condition number of the 6x6 system), "min_eig"}.
+    """
+    import jax.numpy as jnp
+
+    T = jnp.asarray(T_init, jnp.float32)
+    out = None
+    for lvl in reversed(range(len(iterations))):
+        s = 2 ** lvl
+        Kl = np.asarray(K, np.float64).copy()
+        Kl[:2] /= s
+        sd = np.ascontiguousarray(src_depth[::s, ::s])
+        tvm = vertex_map(np.ascontiguousarray(tgt_depth[::s, ::s]), Kl)
+        tn = normal_map(tvm)
+        T, A, count, wsse, wsum = _icp_level(
+            jnp.asarray(vertex_map(sd, Kl).reshape(-1, 3)), jnp.asarray(tvm), jnp.asarray(tn),
+            jnp.asarray(Kl, jnp.float32), T, int(iterations[lvl]), float(outlier_m), float(huber_m))
+        if lvl == 0:
+            n_valid = max(1, int((sd > 0).sum()))
+            out = (A, int(count), float(wsse), float(wsum), n_valid)
+    A, count, wsse, wsum, n_valid = out
+    ev = np.linalg.eigvalsh(np.asarray(A, np.float64))
+    return {"T": np.asarray(T, np.float64), "fitness": count / n_valid,
+            "rmse_m": float(np.sqrt(wsse / max(wsum, 1e-12))),
+            "cond": float(ev[-1] / max(ev[0], 1e-30)), "min_eig": float(ev[0])}

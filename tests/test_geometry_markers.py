@@ -1,0 +1,87 @@
+"""Marker detection, board pose and capture box against the ray-cast scene's ground truth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import shared_path
+from appfusion.core.geometry.markers import (MarkerError, board_pose, box_mask, box_overflow, crop_mesh,
+                                             detect_circles, fit_rigid)
+from test_geometry_scene import (K_DEPTH, K_IR, K_RGB, T_DEPTH_RGB, Scene, bunny_vertices_faces, meta, orbit,
+                                 render_depth, render_ir, render_rgb)
+
+MARKERS = meta()["markers"]
+
+
+def _angle_deg(R):
+    return np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    v, f = bunny_vertices_faces(shared_path("data", "meshes"))
+    return Scene(meshes=[(v, f, (0.6, 0.6, 0.6))]).build()
+
+
+def test_fit_rigid_recovers_a_transform():
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(10, 3))
+    T = orbit(1)[0]
+    Q = P @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(fit_rigid(P, Q), T, atol=1e-9)
+
+
+@pytest.mark.parametrize("k", [0, 7, 15, 22])
+def test_board_pose_from_ir_and_depth_within_2mm_and_half_a_degree(scene, k):
+    poses = orbit(30, 0.6, 45)
+    T = poses[k]
+    ir = render_ir(scene, T)
+    depth = render_depth(scene, T, noise_m_at_1m=0.003, rng=np.random.default_rng(k))
+    circles = detect_circles(ir)
+    assert len(circles) >= 4
+    bp = board_pose(np.array([c.center_px for c in circles]), K_IR, depth, K_DEPTH, MARKERS,
+                    T_board_cam_hint=poses[k - 1] if k else None, frame=f"frame {k}")
+    err_mm = 1000 * np.linalg.norm(bp.T_board_cam[:3, 3] - T[:3, 3])
+    err_deg = _angle_deg(bp.T_board_cam[:3, :3].T @ T[:3, :3])
+    assert err_mm < 2.0 and err_deg < 0.5, (err_mm, err_deg)
+    # Circle 1 really is the one at layout position 1.
+    c1_board = bp.T_board_cam[:3, :3] @ bp.centers_cam[0] + bp.T_board_cam[:3, 3]
+    np.testing.assert_allclose(c1_board[:2], MARKERS["centers_m"][0], atol=0.003)
+
+
+def test_board_pose_from_rgb_uses_the_rgb_camera(scene):
+    T_board_depth = orbit(12, 0.6, 45)[3]
+    rgb = render_rgb(scene, T_board_depth)
+    depth = render_depth(scene, T_board_depth)
+    circles = detect_circles(rgb)
+    bp = board_pose(np.array([c.center_px for c in circles]), K_RGB, depth, K_DEPTH, MARKERS,
+                    T_depth_img=T_DEPTH_RGB, T_board_cam_hint=T_board_depth)
+    T_true = T_board_depth @ T_DEPTH_RGB
+    assert np.linalg.norm(bp.T_board_cam[:3, 3] - T_true[:3, 3]) < 0.002
+
+
+def test_no_markers_is_reported():
+    dark = np.full((488, 640), 30, np.uint16)
+    assert detect_circles(dark) == []
+    with pytest.raises(MarkerError, match="frame 9: found 0 of the 4"):
+        board_pose(np.zeros((0, 2)), K_IR, np.ones((480, 640), np.float32), K_DEPTH, MARKERS, frame="frame 9")
+
+
+def test_wrong_layout_is_rejected(scene):
+    T = orbit(10, 0.6, 45)[0]
+    circles = detect_circles(render_ir(scene, T))
+    bad = dict(MARKERS, centers_m=[[0.1, 0.1], [-0.1, 0.1], [-0.1, -0.1], [0.1, -0.1]])
+    with pytest.raises(MarkerError, match="do not match markers.centers_m"):
+        board_pose(np.array([c.center_px for c in circles]), K_IR, render_depth(scene, T), K_DEPTH, bad)
+
+
+def test_box_mask_crop_and_overflow():
+    P = np.array([[0, 0, 0.1], [0.2, 0, 0.1], [0, 0, -0.01], [0, 0, 0.4], [0.1, 0.1, 0.2]])
+    np.testing.assert_array_equal(box_mask(P, [0.25, 0.25, 0.35]), [True, False, False, False, True])
+    V = np.array([[0, 0, 0.1], [0.01, 0, 0.1], [0, 0.01, 0.1], [0.3, 0, 0.1]], float)
+    F = np.array([[0, 1, 2], [1, 3, 2]])
+    v2, f2 = crop_mesh(V, F, box_mask(V, [0.25, 0.25, 0.35]))
+    assert len(v2) == 3 and f2.tolist() == [[0, 1, 2]]
+    inside = np.array([[0, 0, 0.05]] * 90)
+    outside = np.array([[0.14, 0, 0.05]] * 10)
+    assert box_overflow(np.concatenate([inside, outside]), [0.25, 0.25, 0.35], 0.003) == pytest.approx(0.1)
