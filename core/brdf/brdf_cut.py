@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import hbsab, kmeans
-from .fit import FitConfig, diffuse_level, fit_many
+from .fit import FitConfig, diffuse_level, fit_batch, fit_many
+from .ward import ward_retro
 
 
 @dataclass(frozen=True)
@@ -34,8 +35,18 @@ class CutConfig:
     min_leaf: smallest leaf (points); normal_weight: weight of the normal against the
     position (scaled to the object's size) in the split vector; w_entry: weight for an
     entry to count as observed; min_weight: total weight a reliable node needs;
-    min_coverage: the share of the broad highlight region it must observe; restarts,
-    iters: k-means seeds and Lloyd iterations of a fresh clustering; seed: its PRNG seed.
+    min_coverage: the share of the broad highlight region it must observe; features:
+    what k-means compares, "buffer" (the paper: the nodes' HBSABs less their diffuse
+    level, L2) or "fit" (each node's own Ward fit, (log alpha, rho_weight * log rho_s):
+    robust to nodes observing different parts of the square); pool_diffuse: subtract
+    each node's own diffuse level before pooling a cluster's buffers (diffuse albedo varies
+    within a cluster, and an uneven pedestal reads as a broader lobe); unreliable: how
+    unreliable cut nodes are labelled, "buffer" (the paper: nearest centre by L2 between
+    HBSABs) or "nearest" (each of their leaves takes the label of the nearest leaf of a
+    reliable node: a large unreliable node, never seen near its highlight, can straddle
+    materials); pool: which nodes' buffers a cluster's fit pools, "all" or "reliable"
+    (unreliable nodes add little highlight and may be mislabelled); restarts, iters:
+    k-means seeds and Lloyd iterations of a fresh clustering; seed: its PRNG seed.
     """
 
     min_leaf: int = 32
@@ -45,6 +56,11 @@ class CutConfig:
     min_coverage: float = 0.5
     broad_alpha: float = 0.3
     highlight_level: float = 0.1
+    features: str = "fit"
+    rho_weight: float = 0.25
+    pool_diffuse: bool = True
+    unreliable: str = "nearest"
+    pool: str = "reliable"
     restarts: int = 4
     iters: int = 25
     seed: int = 0
@@ -52,6 +68,12 @@ class CutConfig:
     def __post_init__(self):
         if int(self.min_leaf) < 1:
             raise ValueError(f"CutConfig.min_leaf={self.min_leaf}: must be >= 1")
+        if self.unreliable not in ("buffer", "nearest"):
+            raise ValueError(f"CutConfig.unreliable={self.unreliable!r}: must be 'buffer' or 'nearest'")
+        if self.pool not in ("all", "reliable"):
+            raise ValueError(f"CutConfig.pool={self.pool!r}: must be 'all' or 'reliable'")
+        if self.features not in ("buffer", "fit"):
+            raise ValueError(f"CutConfig.features={self.features!r}: must be 'buffer' or 'fit'")
         if not 0.0 < float(self.min_coverage) <= 1.0:
             raise ValueError(f"CutConfig.min_coverage={self.min_coverage}: must be in (0, 1]")
 
@@ -190,8 +212,10 @@ class Clusters:
 
     labels (N,) int32 per point; leaf_label (L,); k clusters; alpha, alpha_sigma, rms,
     rho_s, diffuse (k,) float32; n_samples (k,) int64; ok (k,) bool (the fit ran and
-    holds); centres, centre_mask (k, E) the k-means centres; cut (C,) node ids and
-    cut_reliable (C,) bool; messages for the user.
+    holds); centres, centre_mask (k, F) the k-means centres; cut (C,) node ids and
+    cut_reliable (C,) bool; leaf_diffuse (L,) the diffuse level taken out of each leaf
+    before pooling (None: not taken out); leaf_pool (L,) the weight each leaf's buffer has
+    in its cluster's fit; messages for the user.
     """
 
     labels: np.ndarray
@@ -208,6 +232,8 @@ class Clusters:
     centre_mask: np.ndarray
     cut: np.ndarray
     cut_reliable: np.ndarray
+    leaf_diffuse: np.ndarray | None = None
+    leaf_pool: np.ndarray | None = None
     messages: list[str] = field(default_factory=list)
 
 
@@ -215,33 +241,81 @@ def _pad(n: int) -> int:
     return max(8, 1 << int(np.ceil(np.log2(max(n, 1)))))
 
 
-def features(sums: np.ndarray, cfg: CutConfig, fit_cfg: FitConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Clustering features of buffers (n, E, NCH): diffuse-subtracted averages x and weights wx, (n, E)."""
+NODE_CHUNK = 32
+
+
+def node_fits(sums: np.ndarray, fit_cfg: FitConfig) -> dict[str, np.ndarray]:
+    """Each buffer's own quick Ward fit (2x2 subsamples, fewer iterations), in fixed chunks so
+    that a growing cut never recompiles. sums (n, E, NCH) -> arrays (n,)."""
+    cfg = FitConfig(**{**fit_cfg.__dict__, "subsamples": 2, "iters": 15, "min_entries": 8})
+    n = len(sums)
+    out: dict[str, list] = {}
+    for s0 in range(0, n, NODE_CHUNK):
+        chunk = np.zeros((NODE_CHUNK,) + sums.shape[1:], np.float32)
+        chunk[: min(NODE_CHUNK, n - s0)] = sums[s0:s0 + NODE_CHUNK]
+        r = fit_many(jnp.asarray(chunk), cfg)
+        for k, v in r.items():
+            out.setdefault(k, []).append(np.asarray(v)[: min(NODE_CHUNK, n - s0)])
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def spec_buffers(sums: np.ndarray, diffuse: np.ndarray, cfg: CutConfig, fit_cfg: FitConfig
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Buffers (n, E, NCH) less their diffuse levels (n,): averages x and weights wx, (n, E)."""
     a = hbsab.averages(jnp.asarray(sums))
-    mask = a["w"] > cfg.w_entry
-    # A fitted diffuse is per cluster; per node the robust percentile stands in for it.
-    dcfg = fit_cfg if fit_cfg.diffuse != "fit" else FitConfig(diffuse="percentile", percentile=fit_cfg.percentile)
-    d = jax.vmap(lambda v, m: diffuse_level(v, m, dcfg))(a["v"], mask)
-    x = jnp.where(mask, a["v"] - d[:, None], 0.0)
+    mask = (a["w"] > cfg.w_entry) & (a["sat"] <= fit_cfg.sat_tol)
+    x = jnp.where(mask, a["v"] - jnp.asarray(diffuse)[:, None], 0.0)
     return np.asarray(x), np.asarray(jnp.where(mask, a["w"], 0.0))
 
 
-def cluster_sums(leaf_sums: np.ndarray, leaf_weights: np.ndarray) -> np.ndarray:
-    """Pooled buffers (K, E, NCH) of clusters from leaf membership weights (L, K) (1 = whole leaf)."""
+def node_diffuse(sums: np.ndarray, nf: dict[str, np.ndarray], cfg: CutConfig, fit_cfg: FitConfig) -> np.ndarray:
+    """Each node's diffuse level (n,): its fit's where that holds, else the robust percentile."""
+    a = hbsab.averages(jnp.asarray(sums))
+    mask = (a["w"] > cfg.w_entry) & (a["sat"] <= fit_cfg.sat_tol)
+    pcfg = FitConfig(diffuse="percentile", percentile=fit_cfg.percentile)
+    pct = np.asarray(jax.vmap(lambda v, m: diffuse_level(v, m, pcfg))(a["v"], mask))
+    return np.where(nf["ok"].astype(bool), nf["diffuse"], pct).astype(np.float32)
+
+
+def cluster_sums(leaf_sums: np.ndarray, leaf_weights: np.ndarray, leaf_diffuse: np.ndarray | None = None
+                 ) -> np.ndarray:
+    """Pooled buffers (K, E, NCH) of clusters from leaf membership weights (L, K) (1 = whole
+    leaf), each leaf's diffuse level (L,) taken out first when given."""
     L, E, C = leaf_sums.shape
-    flat = leaf_sums.reshape(L, E * C)
-    out = np.zeros((leaf_weights.shape[1], E * C), np.float32)
+    out = np.zeros((leaf_weights.shape[1], E, C), np.float32)
     for k in range(leaf_weights.shape[1]):
         nz = np.flatnonzero(leaf_weights[:, k] > 0)
         if len(nz):
-            out[k] = leaf_weights[nz, k] @ flat[nz]
-    return out.reshape(-1, E, C)
+            out[k] = np.tensordot(leaf_weights[nz, k], leaf_sums[nz], 1)
+            if leaf_diffuse is not None:
+                out[k, :, hbsab.WV] -= np.tensordot(leaf_weights[nz, k] * leaf_diffuse[nz],
+                                                    leaf_sums[nz, :, hbsab.W], 1)
+    return out
 
 
-def fit_clusters(leaf_sums: np.ndarray, leaf_weights: np.ndarray, fit_cfg: FitConfig) -> dict[str, np.ndarray]:
-    """Ward fits (each (K,)) of the clusters' pooled buffers."""
-    r = fit_many(jnp.asarray(cluster_sums(leaf_sums, leaf_weights)), fit_cfg)
-    return {k: np.asarray(v) for k, v in r.items()}
+def pool_weights(leaf_label: np.ndarray, leaf_pool: np.ndarray, k: int) -> np.ndarray:
+    """Leaf weights (L, k) for :func:`cluster_sums`: each leaf in its cluster with its pool
+    weight; a cluster with no pooled leaf falls back to all its leaves."""
+    member = np.eye(k, dtype=np.float32)[leaf_label]
+    w = member * leaf_pool[:, None]
+    empty = w.sum(0) == 0
+    w[:, empty] = member[:, empty]
+    return w
+
+
+def fit_clusters(leaf_sums: np.ndarray, leaf_weights: np.ndarray, fit_cfg: FitConfig,
+                 leaf_diffuse: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Ward fits (each (K,)) of the clusters' pooled buffers. With per-leaf diffuse levels
+    taken out, the fit's own diffuse is a free residual offset."""
+    cfg = fit_cfg if leaf_diffuse is None else FitConfig(**{**fit_cfg.__dict__, "diffuse": "fit"})
+    return fit_batch(cluster_sums(leaf_sums, leaf_weights, leaf_diffuse), cfg)
+
+
+def centre_lobes(log_alpha: np.ndarray, log_rho: np.ndarray, res: int) -> np.ndarray:
+    """The HBSAB (K, E) of Ward lobes rho_s f(alpha; h, h) at the entry centres."""
+    h = hbsab.square_to_hemi(jnp.asarray(hbsab.entry_centres(res)))
+    f = ward_retro(jnp.exp(jnp.asarray(log_alpha))[:, None], h[None])
+    return np.asarray(jnp.exp(jnp.asarray(log_rho))[:, None] * f, np.float32)
 
 
 def _where(tree: CutTree, nodes: np.ndarray) -> str:
@@ -280,61 +354,82 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     ``restart``) and keeps its label colours where the clusters overlap.
     """
     messages: list[str] = []
+    res = int(round(leaf_sums.shape[1] ** 0.5))
     reliable, _ = reliability(tree, leaf_sums, cfg)
     cut = cut_nodes(tree, reliable)
-    rel = reliable[cut]
+    n_cut = len(cut)
     cut_sums = np.add.reduceat(leaf_sums, tree.leaf_lo[cut], axis=0)
-    x, wx = features(cut_sums, cfg, fit_cfg)
+    nf = node_fits(cut_sums, fit_cfg)
+    diffuse = node_diffuse(cut_sums, nf, cfg, fit_cfg)
+    x, wx = spec_buffers(cut_sums, diffuse, cfg, fit_cfg)
+    rel = reliable[cut] & (nf["ok"].astype(bool) if cfg.features == "fit" else True)
     n_rel = int(rel.sum())
-    k = min(int(k_wanted), n_rel)
+    k = min(int(k_wanted), n_rel, kmeans.KMAX)
     if n_rel == 0:
         worst = cut[np.argmax(tree.leaf_hi[cut] - tree.leaf_lo[cut])]
         messages.append("no region has enough IR samples for clustering yet: keep scanning, "
                         f"e.g. the region {_where(tree, np.array([worst]))}")
         k = 1
-    elif k < k_wanted:
+    elif k < k_wanted and n_rel < k_wanted:
         messages.append(f"only {n_rel} region(s) have reliable IR samples: using {k} cluster(s) "
                         f"instead of {k_wanted}; scan more to support more")
 
-    n_cut = len(cut)
+    if cfg.features == "fit":
+        feat = np.stack([np.log(np.maximum(nf["alpha"], 1e-3)),
+                         cfg.rho_weight * np.log(np.maximum(nf["rho_s"], 1e-9))], 1).astype(np.float32)
+        fw = np.ones_like(feat)
+    else:
+        feat, fw = x, wx
     cap = _pad(n_cut)
-    xp = np.zeros((cap, x.shape[1]), np.float32)
-    wp = np.zeros_like(xp)
-    xp[:n_cut], wp[:n_cut] = x, wx
+    fp = np.zeros((cap, feat.shape[1]), np.float32)
+    fwp = np.zeros_like(fp)
+    fp[:n_cut], fwp[:n_cut] = feat, fw
     validp = np.zeros(cap, bool)
     validp[:n_cut] = rel
-    if n_rel == 0:
-        lab = np.zeros(n_cut, np.int64)
-        c = np.zeros((1, x.shape[1]), np.float32)
-        m = np.zeros_like(c)
-    else:
-        if prev is not None and prev.k == k and not restart:
-            lab_r, c, m, _ = kmeans.kmeans_from(jnp.asarray(xp), jnp.asarray(wp), jnp.asarray(validp),
+    lab = np.zeros(n_cut, np.int64)
+    c = np.zeros((1, feat.shape[1]), np.float32)
+    m = np.zeros_like(c)
+    if n_rel > 0:
+        if prev is not None and prev.k == k and prev.centres.shape[1] == feat.shape[1] and not restart:
+            lab_r, c, m, _ = kmeans.kmeans_from(jnp.asarray(fp), jnp.asarray(fwp), jnp.asarray(validp),
                                                 jnp.asarray(prev.centres), jnp.asarray(prev.centre_mask))
         else:
-            lab_r, c, m = kmeans.kmeans(jnp.asarray(xp), jnp.asarray(wp), jnp.asarray(validp),
+            lab_r, c, m = kmeans.kmeans(jnp.asarray(fp), jnp.asarray(fwp), jnp.asarray(validp),
                                         jax.random.PRNGKey(cfg.seed), k=k, restarts=cfg.restarts, iters=cfg.iters)
-        lab_u, dist = kmeans.assign(jnp.asarray(xp), jnp.asarray(wp), c, m)
-        lab = np.where(rel, np.asarray(lab_r)[:n_cut], np.asarray(lab_u)[:n_cut])
         c, m = np.asarray(c), np.asarray(m)
-        # Unreliable nodes that share no entry with any centre take the label of the
-        # nearest reliable node in space and orientation.
-        lost = ~rel & (np.asarray(dist)[:n_cut] >= 1e29)
-        if lost.any():
-            rid = cut[rel]
-            f_r = np.concatenate([tree.centre[rid], tree.mean_normal[rid] * 0.05], 1)
-            f_l = np.concatenate([tree.centre[cut[lost]], tree.mean_normal[cut[lost]] * 0.05], 1)
-            near = np.argmin(((f_l[:, None] - f_r[None]) ** 2).sum(-1), 1)
-            lab[lost] = lab[rel][near]
+        lab[rel] = np.asarray(lab_r)[:n_cut][rel]
+        # Unreliable nodes: L2 between their diffuse-free HBSAB and each centre's, the
+        # centre's HBSAB being its Ward lobe when the features are fits.
+        cb, cm = (centre_lobes(c[:, 0], c[:, 1] / cfg.rho_weight, res), np.ones((k, res * res), np.float32)) \
+            if cfg.features == "fit" else (c, m)
+        lab_u, dist = kmeans.assign(jnp.asarray(x), jnp.asarray(wx), jnp.asarray(cb), jnp.asarray(cm))
+        lab_u, dist = np.asarray(lab_u), np.asarray(dist)
+        lab[~rel] = lab_u[~rel]
 
-    leaf_label = np.repeat(lab, tree.leaf_hi[cut] - tree.leaf_lo[cut]).astype(np.int32)
+    span = tree.leaf_hi[cut] - tree.leaf_lo[cut]
+    leaf_label = np.repeat(lab, span).astype(np.int32)
+    leaf_rel = np.repeat(rel, span)
+    if n_rel > 0:
+        # Leaves of unreliable nodes that share no entry with any centre (or all of them,
+        # with unreliable="nearest") take the label of the nearest reliable leaf.
+        lost = np.repeat(~rel & ((dist >= 1e29) | (cfg.unreliable == "nearest")), span)
+        if lost.any():
+            lc = tree.centre[tree.node_of_leaf]
+            src = np.flatnonzero(leaf_rel)
+            dst = np.flatnonzero(lost)
+            for s0 in range(0, len(dst), 4096):
+                d = dst[s0:s0 + 4096]
+                near = np.argmin(((lc[d, None, :] - lc[None, src, :]) ** 2).sum(-1), 1)
+                leaf_label[d] = leaf_label[src[near]]
+    leaf_diffuse = np.repeat(diffuse, span).astype(np.float32) if cfg.pool_diffuse else None
     if prev is not None and n_rel > 0:
         perm = _match(prev.leaf_label, leaf_label, k, np.diff(tree.leaf_start).astype(np.float64))
         inv = np.argsort(perm)
         leaf_label = perm[leaf_label].astype(np.int32)
         c, m = c[inv], m[inv]
-    onehot = np.eye(k, dtype=np.float32)[leaf_label]
-    r = fit_clusters(leaf_sums, onehot, fit_cfg)
+    leaf_pool = (leaf_rel if cfg.pool == "reliable" and n_rel > 0 else np.ones(len(leaf_label), bool))
+    leaf_pool = leaf_pool.astype(np.float32)
+    r = fit_clusters(leaf_sums, pool_weights(leaf_label, leaf_pool, k), fit_cfg, leaf_diffuse)
     ok = r["ok"].astype(bool) & (n_rel > 0)
     for j in np.flatnonzero(~ok):
         nodes = cut[leaf_label[tree.leaf_lo[cut]] == j]
@@ -346,4 +441,4 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
                     rms=r["rms"].astype(np.float32), rho_s=r["rho_s"].astype(np.float32),
                     diffuse=r["diffuse"].astype(np.float32), n_samples=r["n_samples"].astype(np.int64),
                     ok=ok, centres=c, centre_mask=m, cut=cut.astype(np.int32), cut_reliable=rel,
-                    messages=messages)
+                    leaf_diffuse=leaf_diffuse, leaf_pool=leaf_pool, messages=messages)

@@ -26,16 +26,19 @@ from . import hbsab
 from .ward import ward_lobe_h, ward_specular_and_jacobian
 
 ALPHA_MIN, ALPHA_MAX = 0.005, 2.0
+PEAK_CAP = 50.0  # the fitted lobe's peak may exceed the samples' range at most this many times
 _ALPHA_GRID = np.geomspace(0.01, 1.5, 64).astype(np.float32)
 
 
 @dataclass(frozen=True)
 class FitConfig:
     """w_min: entry weight threshold; diffuse: "min" (paper), "percentile" (at ``percentile`` %)
-    or "fit" (a third least-squares parameter, started at the percentile);
+    or "fit" (a third least-squares parameter);
     bistatic: use the entries' mean q; centroid: place samples at their centroid; subsamples:
     the model of an entry is the lobe averaged over a subsamples^2 grid spanning one entry
-    (around the centroid), since its samples spread over the entry (1 = a point model); min_entries:
+    (around the centroid), since its samples spread over the entry (1 = a point model); sat_tol:
+    entries where saturated samples hold more than this share of the weight are dropped
+    (their average is biased low); min_entries:
     fewer samples than this and the fit is not run; iters: LM iterations."""
 
     w_min: float = 1.0
@@ -44,6 +47,7 @@ class FitConfig:
     bistatic: bool = False
     centroid: bool = True
     subsamples: int = 4
+    sat_tol: float = 0.1
     min_entries: int = 12
     iters: int = 40
 
@@ -62,7 +66,7 @@ def samples(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     """BRDF samples of one buffer (E, NCH): mask, weight, value, q, each (E,), and cos_h (E, s^2)
     of the entry's subsample grid."""
     a = hbsab.averages(sums)
-    mask = a["w"] > cfg.w_min
+    mask = (a["w"] > cfg.w_min) & (a["sat"] <= cfg.sat_tol)
     res = int(round(sums.shape[-2] ** 0.5))
     uv = a["uv"] if cfg.centroid else jnp.asarray(hbsab.entry_centres(res))
     n = int(cfg.subsamples)
@@ -88,8 +92,7 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     s = samples(sums, cfg)
     mask, w, v, cos_h = s["mask"], s["w"], s["v"], s["cos_h"]
     free = cfg.diffuse == "fit"
-    start = FitConfig(**{**cfg.__dict__, "diffuse": "percentile"}) if free else cfg
-    d0 = diffuse_level(v, mask, start)
+    d0 = diffuse_level(v, mask, cfg) if not free else jnp.float32(0.0)
     q = s["q"] if cfg.bistatic else jnp.ones_like(v)
     cos_io = cos_h * cos_h
 
@@ -102,13 +105,31 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     def cost(p):
         return jnp.sum(w * jnp.where(mask, v - model(p)[0], 0.0) ** 2)
 
-    # Start from the best of a grid in alpha, rho_s in closed form (it enters linearly).
-    y0 = jnp.where(mask, v - d0, 0.0)
+    # A lobe may peak above the highest sample (saturated peaks are masked) but not by
+    # orders of magnitude: that would be a spike fitted to a single entry.
+    span = jnp.max(jnp.where(mask, v, -jnp.inf)) - jnp.min(jnp.where(mask, v, jnp.inf))
+    span = jnp.where(jnp.isfinite(span), jnp.maximum(span, 1e-12), 1.0)
+
+    def rho_cap(alpha):
+        return PEAK_CAP * span * 4.0 * jnp.pi * alpha * alpha
+
+    # Start from the best of a grid in alpha, rho_s (and a free diffuse) in closed form:
+    # they enter linearly.
     f_grid = ward_lobe_h(jnp.asarray(_ALPHA_GRID)[:, None, None], cos_h, cos_io).mean(-1) * q
-    rho_grid = jnp.sum(w * y0 * f_grid, -1) / jnp.maximum(jnp.sum(w * f_grid * f_grid, -1), 1e-30)
-    c_grid = jnp.sum(w * (y0 - rho_grid[:, None] * f_grid) ** 2, -1)
+    vm = jnp.where(mask, v, 0.0)
+    sff, sf = jnp.sum(w * f_grid * f_grid, -1), jnp.sum(w * f_grid, -1)
+    svf, sv, s1 = jnp.sum(w * vm * f_grid, -1), jnp.sum(w * vm), jnp.maximum(jnp.sum(w), 1e-30)
+    if free:
+        det = sff * s1 - sf * sf
+        rho_g = jnp.where(det > 0, (svf * s1 - sf * sv) / jnp.where(det > 0, det, 1.0), 0.0)
+        rho_g = jnp.clip(rho_g, 0.0, rho_cap(jnp.asarray(_ALPHA_GRID)))
+        d_g = (sv - rho_g * sf) / s1
+    else:
+        rho_g = jnp.clip((svf - d0 * sf) / jnp.maximum(sff, 1e-30), 0.0, rho_cap(jnp.asarray(_ALPHA_GRID)))
+        d_g = jnp.full_like(rho_g, d0)
+    c_grid = jnp.sum(w * (vm - d_g[:, None] - rho_g[:, None] * f_grid) ** 2 * mask, -1)
     k0 = jnp.argmin(c_grid)
-    p0 = jnp.stack([jnp.asarray(_ALPHA_GRID)[k0], rho_grid[k0], d0])
+    p0 = jnp.stack([jnp.asarray(_ALPHA_GRID)[k0], rho_g[k0], d_g[k0]])
     fixed = jnp.diag(jnp.array([0.0, 0.0, 0.0 if free else 1.0]))
 
     def normal_eq(p):
@@ -120,7 +141,9 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
         p, lam, c = state
         A, g = normal_eq(p)
         dp = jnp.linalg.solve(A + lam * jnp.diag(jnp.diag(A) + 1e-30), g)
-        pn = (p + dp).at[0].set(jnp.clip(p[0] + dp[0], ALPHA_MIN, ALPHA_MAX))
+        # alpha stays in range and rho_s non-negative: a lobe is never fitted upside down.
+        a_n = jnp.clip(p[0] + dp[0], ALPHA_MIN, ALPHA_MAX)
+        pn = (p + dp).at[0].set(a_n).at[1].set(jnp.clip(p[1] + dp[1], 0.0, rho_cap(a_n)))
         cn = cost(pn)
         better = jnp.isfinite(cn) & (cn < c)
         return (jnp.where(better, pn, p), jnp.where(better, lam * 0.3, lam * 4.0), jnp.where(better, cn, c))
@@ -131,8 +154,10 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     n_par = 3 if free else 2
     cov = jnp.linalg.inv(A) * (c / jnp.maximum(n - n_par, 1))
     wsum = jnp.maximum(jnp.sum(w), 1e-30)
-    ok = (n >= cfg.min_entries) & (p[1] > 0) & jnp.isfinite(p[0])
-    return {"alpha": p[0], "rho_s": p[1], "diffuse": p[2], "alpha_sigma": jnp.sqrt(jnp.maximum(cov[0, 0], 0.0)),
+    sigma = jnp.sqrt(jnp.maximum(cov[0, 0], 0.0))
+    inside = (p[0] > ALPHA_MIN * 1.01) & (p[0] < ALPHA_MAX * 0.99) & (p[1] < rho_cap(p[0]) * 0.99)
+    ok = (n >= cfg.min_entries) & (p[1] > 0) & inside & jnp.isfinite(sigma)
+    return {"alpha": p[0], "rho_s": p[1], "diffuse": p[2], "alpha_sigma": sigma,
             "rms": jnp.sqrt(c / wsum), "n_samples": n, "ok": ok}
 
 
@@ -140,8 +165,8 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
 def fit(sums: jnp.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, jnp.ndarray]:
     """Fit one buffer (E, NCH). Returns scalars: alpha, rho_s (in the buffer's value units),
     diffuse (the subtracted level), alpha_sigma (1-sigma from the Gauss-Newton covariance
-    scaled by the residual), rms (weighted residual), n_samples, ok (enough samples and a
-    positive specular)."""
+    scaled by the residual), rms (weighted residual), n_samples, ok (enough samples, a
+    positive specular and alpha inside its range)."""
     return _fit_one(sums, cfg)
 
 
@@ -149,3 +174,13 @@ def fit(sums: jnp.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, jnp.ndarra
 def fit_many(sums: jnp.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, jnp.ndarray]:
     """:func:`fit` vmapped over buffers (K, E, NCH); every output is (K,)."""
     return jax.vmap(lambda s: _fit_one(s, cfg))(sums)
+
+
+def fit_batch(sums: np.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, np.ndarray]:
+    """:func:`fit_many` over (K, E, NCH) padded to a power of two (few compiles as K
+    changes); numpy outputs (K,)."""
+    k = len(sums)
+    cap = 1 << max(0, int(np.ceil(np.log2(max(k, 1)))))
+    pad = np.zeros((cap,) + tuple(sums.shape[1:]), np.float32)
+    pad[:k] = sums
+    return {name: np.asarray(v)[:k] for name, v in fit_many(jnp.asarray(pad), cfg).items()}

@@ -30,14 +30,14 @@ def counts_to_intensity(counts: jnp.ndarray, bg: float, gamma: float) -> jnp.nda
 def fuse_frame(leaf_sums: jnp.ndarray, points: jnp.ndarray, frames: jnp.ndarray, leaf_of_point: jnp.ndarray,
                idx: jnp.ndarray, counts: jnp.ndarray, valid: jnp.ndarray, cam_board: jnp.ndarray,
                emitter_board: jnp.ndarray, bg: jnp.ndarray, gamma: jnp.ndarray,
-               res: int, min_cos: float, bistatic: bool) -> jnp.ndarray:
+               res: int, min_cos: float, bistatic: bool, saturation: float = 1023.0) -> jnp.ndarray:
     """Add one frame's samples into the leaves' buffers.
 
     leaf_sums: (L, res^2, NCH) float32, donated; points (N, 3), frames (N, 3, 3) local
     frames (rows t, b, n) and leaf_of_point (N,) int32 of all points; idx (S,) int32 seen
     points, counts (S,) float32 their IR counts, valid (S,) bool (False = padding);
     cam_board, emitter_board (3,) the receiver and emitter in the board frame;
-    bg, gamma: the IR calibration.
+    bg, gamma: the IR calibration; counts at ``saturation`` are clipped readings.
     """
     p = points[idx]
     F = frames[idx]
@@ -50,4 +50,5 @@ def fuse_frame(leaf_sums: jnp.ndarray, points: jnp.ndarray, frames: jnp.ndarray,
     wi_l = jnp.einsum("sij,sj->si", F, wi)
     x = counts_to_intensity(counts, bg, gamma)
     v = x * d_i[:, 0] ** 2 / jnp.maximum(wi_l[:, 2], 1e-6)
-    return hbsab.update(leaf_sums, leaf_of_point[idx], wi_l, wo_l, v, valid, res=res, min_cos=min_cos)
+    return hbsab.update(leaf_sums, leaf_of_point[idx], wi_l, wo_l, v, valid, res=res, min_cos=min_cos,
+                        saturated=counts >= saturation)

@@ -18,7 +18,12 @@ Three more running sums ride along, each an average with the same weights:
     WU, WT = sum w (u, v)
 
     the centroid of the samples' half vectors in the square, so the fit sees where an
-    entry's samples fell rather than the entry's centre.
+    entry's samples fell rather than the entry's centre;
+
+    WS = sum w over saturated samples
+
+    which are kept out of the average (their true value is unknown, only that it is
+    large) but counted, so that the fit can drop entries whose average they would bias.
 
 A buffer is a float32 array (..., res * res, NCH). Samples whose wi or wo is grazing
 (cos <= min_cos), whose value or directions are not finite, or that are padding, get
@@ -33,8 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-W, WV, WQ, WU, WT = range(5)
-NCH = 5
+W, WV, WQ, WU, WT, WS = range(6)
+NCH = 6
 
 
 @dataclass(frozen=True)
@@ -106,42 +111,49 @@ def local_frames(normals: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------- samples -> buffers
 
 def sample_rows(wi: jnp.ndarray, wo: jnp.ndarray, value: jnp.ndarray, valid: jnp.ndarray,
-                res: int, min_cos: float) -> tuple[jnp.ndarray, jnp.ndarray]:
+                res: int, min_cos: float, saturated: jnp.ndarray | None = None
+                ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Local-frame samples -> (entry (S,) int32, row (S, NCH) float32) to add into a buffer.
 
     wi, wo: (S, 3) unit directions in the point's local frame (normal = +z);
-    value: (S,) the sample's reflectance value; valid: (S,) bool (False = padding).
+    value: (S,) the sample's reflectance value; valid: (S,) bool (False = padding);
+    saturated: (S,) bool, samples whose sensor reading clipped (default none).
     """
     ci, co = wi[:, 2], wo[:, 2]
-    ok = valid & (ci > min_cos) & (co > min_cos) & jnp.isfinite(value)
-    ok &= jnp.all(jnp.isfinite(wi), -1) & jnp.all(jnp.isfinite(wo), -1)
+    geo = valid & (ci > min_cos) & (co > min_cos)
+    geo &= jnp.all(jnp.isfinite(wi), -1) & jnp.all(jnp.isfinite(wo), -1)
+    sat = geo & (saturated if saturated is not None else jnp.zeros_like(valid))
+    ok = geo & ~sat & jnp.isfinite(value)
     h = wi + wo
     h = h / jnp.maximum(jnp.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
-    h = jnp.where(ok[:, None], h, jnp.array([0.0, 0.0, 1.0], h.dtype))
+    h = jnp.where((ok | sat)[:, None], h, jnp.array([0.0, 0.0, 1.0], h.dtype))
     uv = hemi_to_square(h)
     q = h[:, 2] / jnp.sqrt(jnp.maximum(ci * co, 1e-12))
     w = jnp.where(ok, co, 0.0)
     v = jnp.where(ok, value, 0.0)
-    row = jnp.stack([w, w * v, w * jnp.where(ok, q, 0.0), w * uv[:, 0], w * uv[:, 1]], -1)
+    row = jnp.stack([w, w * v, w * jnp.where(ok, q, 0.0), w * uv[:, 0], w * uv[:, 1],
+                     jnp.where(sat, co, 0.0)], -1)
     return texel_of(uv, res), row.astype(jnp.float32)
 
 
 @partial(jax.jit, static_argnames=("res", "min_cos"), donate_argnums=(0,))
 def update(sums: jnp.ndarray, buf: jnp.ndarray, wi: jnp.ndarray, wo: jnp.ndarray,
-           value: jnp.ndarray, valid: jnp.ndarray, res: int, min_cos: float) -> jnp.ndarray:
+           value: jnp.ndarray, valid: jnp.ndarray, res: int, min_cos: float,
+           saturated: jnp.ndarray | None = None) -> jnp.ndarray:
     """Add samples into buffers in one scatter-add (eq. 3 as running sums).
 
     sums: (B, res * res, NCH) float32, donated (updated in place);
     buf: (S,) int32 which buffer each sample goes to; the rest as :func:`sample_rows`.
     """
-    entry, row = sample_rows(wi, wo, value, valid, res, min_cos)
+    entry, row = sample_rows(wi, wo, value, valid, res, min_cos, saturated)
     return sums.at[buf, entry].add(row, mode="drop")
 
 
 # ---------------------------------------------------------------- reading buffers
 
 def averages(sums: jnp.ndarray) -> dict[str, jnp.ndarray]:
-    """Running averages of buffers (..., E, NCH): ``w``, ``v``, ``q`` (...,E), ``uv`` (..., E, 2).
+    """Running averages of buffers (..., E, NCH): ``w``, ``v``, ``q``, ``sat`` (the saturated
+    share of the weight) (..., E), ``uv`` (..., E, 2).
 
     Entries with no weight read v = 0, q = 1 and uv = the entry centre.
     """
@@ -152,4 +164,6 @@ def averages(sums: jnp.ndarray) -> dict[str, jnp.ndarray]:
     inv = jnp.where(has, 1.0 / jnp.where(has, w, 1.0), 0.0)
     centre = jnp.asarray(entry_centres(res))
     uv = jnp.where(has[..., None], sums[..., WU:WT + 1] * inv[..., None], centre)
-    return {"w": w, "v": sums[..., WV] * inv, "q": jnp.where(has, sums[..., WQ] * inv, 1.0), "uv": uv}
+    ws = sums[..., WS]
+    sat = ws / jnp.maximum(w + ws, 1e-30)
+    return {"w": w, "v": sums[..., WV] * inv, "q": jnp.where(has, sums[..., WQ] * inv, 1.0), "uv": uv, "sat": sat}

@@ -36,10 +36,16 @@ def centres(x: jnp.ndarray, wx: jnp.ndarray, onehot: jnp.ndarray) -> tuple[jnp.n
     return swx / jnp.where(sw > 0, sw, 1.0), m
 
 
-def _lloyd(x, wx, valid, c, m, iters):
+KMAX = 16  # centres are padded to this many, so a change of k never recompiles
+
+
+def _lloyd(x, wx, valid, c, m, active, iters):
+    def near(c, m):
+        return jnp.where(active[None, :], distances(x, wx, c, m), _BIG)
+
     def step(_, cm):
         c, m = cm
-        lab = jnp.argmin(distances(x, wx, c, m), -1)
+        lab = jnp.argmin(near(c, m), -1)
         oh = jax.nn.one_hot(lab, c.shape[0], dtype=x.dtype) * valid[:, None]
         cn, mn = centres(x, wx, oh)
         # An emptied cluster keeps its old centre rather than collapsing to zero.
@@ -47,25 +53,25 @@ def _lloyd(x, wx, valid, c, m, iters):
         return jnp.where(alive[:, None], cn, c), jnp.where(alive[:, None], mn, m)
 
     c, m = jax.lax.fori_loop(0, iters, step, (c, m))
-    d = distances(x, wx, c, m)
+    d = near(c, m)
     lab = jnp.argmin(d, -1)
-    inertia = jnp.sum(jnp.where(valid, jnp.min(d, -1), 0.0))
+    inertia = jnp.sum(jnp.where(valid > 0, jnp.min(d, -1), 0.0))
     return c, m, lab, inertia
 
 
 def _plusplus(key, x, wx, valid, k):
-    """k-means++ seeding restricted to valid buffers."""
+    """k-means++ seeding (k dynamic, at most KMAX) restricted to valid buffers."""
     n, e = x.shape
     p0 = valid / jnp.sum(valid)
     key, sub = jax.random.split(key)
     first = jax.random.choice(sub, n, p=p0)
-    c = jnp.zeros((k, e), x.dtype).at[0].set(x[first])
-    m = jnp.zeros((k, e), x.dtype).at[0].set((wx[first] > 0).astype(x.dtype))
+    c = jnp.zeros((KMAX, e), x.dtype).at[0].set(x[first])
+    m = jnp.zeros((KMAX, e), x.dtype).at[0].set((wx[first] > 0).astype(x.dtype))
 
     def pick(i, state):
         key, c, m = state
         d = distances(x, wx, c, m)
-        used = jnp.arange(k) < i
+        used = jnp.arange(KMAX) < i
         dmin = jnp.min(jnp.where(used[None, :], d, _BIG), -1)
         dmin = jnp.where((valid > 0) & (dmin < _BIG), dmin, 0.0)
         p = jnp.where(jnp.sum(dmin) > 0, dmin / jnp.maximum(jnp.sum(dmin), 1e-30), p0)
@@ -77,35 +83,58 @@ def _plusplus(key, x, wx, valid, k):
     return c, m
 
 
-@partial(jax.jit, static_argnames=("k", "restarts", "iters"))
-def kmeans(x: jnp.ndarray, wx: jnp.ndarray, valid: jnp.ndarray, key: jax.Array, k: int,
-           restarts: int = 8, iters: int = 30) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
-    """k-means++ with ``restarts`` seeds, the lowest inertia wins.
-
-    x, wx: (n, E) buffers and entry weights; valid: (n,) bool. Returns labels (n,),
-    centres (k, E) and their masks (k, E).
-    """
+@partial(jax.jit, static_argnames=("restarts", "iters"))
+def _kmeans(x, wx, valid, key, k, restarts, iters):
     validf = valid.astype(x.dtype)
+    active = jnp.arange(KMAX) < k
 
     def one(kk):
         c, m = _plusplus(kk, x, wx, validf, k)
-        return _lloyd(x, wx, validf, c, m, iters)
+        return _lloyd(x, wx, validf, c, m, active, iters)
 
     c, m, lab, inertia = jax.vmap(one)(jax.random.split(key, restarts))
     best = jnp.argmin(inertia)
     return lab[best], c[best], m[best]
 
 
+def kmeans(x: jnp.ndarray, wx: jnp.ndarray, valid: jnp.ndarray, key: jax.Array, k: int,
+           restarts: int = 8, iters: int = 30) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """k-means++ with ``restarts`` seeds, the lowest inertia wins (1 <= k <= KMAX).
+
+    x, wx: (n, E) buffers and entry weights; valid: (n,) bool. Returns labels (n,),
+    centres (k, E) and their masks (k, E).
+    """
+    if not 1 <= int(k) <= KMAX:
+        raise ValueError(f"kmeans: k={k} must be between 1 and {KMAX}")
+    lab, c, m = _kmeans(x, wx, valid, key, jnp.int32(k), restarts, iters)
+    return lab, c[:k], m[:k]
+
+
 @partial(jax.jit, static_argnames=("iters",))
+def _kmeans_from(x, wx, valid, c, m, active, iters):
+    return _lloyd(x, wx, valid.astype(x.dtype), c, m, active, iters)
+
+
+def _padk(a: jnp.ndarray) -> jnp.ndarray:
+    return jnp.zeros((KMAX,) + a.shape[1:], a.dtype).at[: a.shape[0]].set(a)
+
+
 def kmeans_from(x: jnp.ndarray, wx: jnp.ndarray, valid: jnp.ndarray, c: jnp.ndarray, m: jnp.ndarray,
                 iters: int = 10) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Lloyd iterations warm-started from centres c, masks m (k, E): labels, centres, masks, inertia."""
-    c, m, lab, inertia = _lloyd(x, wx, valid.astype(x.dtype), c, m, iters)
-    return lab, c, m, inertia
+    k = c.shape[0]
+    c2, m2, lab, inertia = _kmeans_from(x, wx, valid, _padk(jnp.asarray(c)), _padk(jnp.asarray(m)),
+                                        jnp.arange(KMAX) < k, iters)
+    return lab, c2[:k], m2[:k], inertia
 
 
 @jax.jit
+def _assign(x, wx, c, m, active):
+    d = jnp.where(active[None, :], distances(x, wx, c, m), _BIG)
+    return jnp.argmin(d, -1), jnp.min(d, -1)
+
+
 def assign(x: jnp.ndarray, wx: jnp.ndarray, c: jnp.ndarray, m: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Nearest centre (n,) and its distance (n,) (BIG where no entry overlaps)."""
-    d = distances(x, wx, c, m)
-    return jnp.argmin(d, -1), jnp.min(d, -1)
+    k = c.shape[0]
+    return _assign(x, wx, _padk(jnp.asarray(c)), _padk(jnp.asarray(m)), jnp.arange(KMAX) < k)

@@ -38,7 +38,8 @@ def reassign(result: ReflectanceResult, point_ids: np.ndarray, cluster: int) -> 
     labels[ids] = int(cluster)
     k = max(k_old, int(cluster) + 1)
     memb = leaf_membership(labels, result.leaf_of_point, result.leaf_sums.shape[0], k)
-    r = fit_clusters(result.leaf_sums, memb[:, affected], result.fit_config())
+    leaf_diffuse = result.leaf_diffuse if len(result.leaf_diffuse) else None
+    r = fit_clusters(result.leaf_sums, memb[:, affected], result.fit_config(), leaf_diffuse)
 
     def put(old: np.ndarray, new: np.ndarray, fill) -> np.ndarray:
         out = np.concatenate([np.asarray(old), np.full(k - k_old, fill, np.asarray(old).dtype)])

@@ -40,7 +40,8 @@ class ReflectanceResult:
 
     labels (N,) int32; alpha, alpha_sigma, fit_rms (K,) float32; n_samples (K,) int64;
     fit_ok (K,) bool; rho_s_ir, diffuse_ir (K,) in the buffers' relative units;
-    leaf_sums (L, res^2, NCH) float32 and leaf_of_point (N,) int32 (for :mod:`.refine`);
+    leaf_sums (L, res^2, NCH) float32, leaf_of_point (N,) int32 and leaf_diffuse (L,) the
+    diffuse level taken out of each leaf before pooling ((0,): none) (for :mod:`.refine`);
     the settings the fit used (res, bistatic, diffuse, w_min, percentile) and the IR
     calibration (gamma, background).
     """
@@ -55,6 +56,7 @@ class ReflectanceResult:
     diffuse_ir: np.ndarray
     leaf_sums: np.ndarray
     leaf_of_point: np.ndarray
+    leaf_diffuse: np.ndarray
     res: int = 32
     bistatic: bool = True
     diffuse: str = "fit"
@@ -179,13 +181,13 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                                    min_cos=opt.min_cos)
         c = ir[pix[:, 1], pix[:, 0]].astype(np.float32)
         m = len(idx)
-        idx_p[:m], cnt_p[:m], val_p[:m] = idx, c, c < SATURATED
+        idx_p[:m], cnt_p[:m], val_p[:m] = idx, c, True
         val_p[m:] = False
         emitter = T[:3, :3] @ e_depth + T[:3, 3]
         leaf_sums = fuse_frame(leaf_sums, pts_j, frames_j, leaf_j, jnp.asarray(idx_p), jnp.asarray(cnt_p),
                                jnp.asarray(val_p), jnp.asarray(T[:3, 3], jnp.float32),
                                jnp.asarray(emitter, jnp.float32), jnp.float32(bg), jnp.float32(gamma),
-                               res=opt.res, min_cos=opt.min_cos, bistatic=opt.bistatic)
+                               res=opt.res, min_cos=opt.min_cos, bistatic=opt.bistatic, saturation=SATURATED)
         n_frames += 1
         frac = min(0.99, n_frames / expected)
         if n_frames % opt.refresh_every == 0:
@@ -213,6 +215,7 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
         labels=clusters.labels.astype(np.int32), alpha=clusters.alpha, alpha_sigma=clusters.alpha_sigma,
         fit_rms=clusters.rms, n_samples=clusters.n_samples, fit_ok=clusters.ok, rho_s_ir=clusters.rho_s,
         diffuse_ir=clusters.diffuse, leaf_sums=np.asarray(leaf_sums), leaf_of_point=tree.leaf_of_point,
+        leaf_diffuse=(clusters.leaf_diffuse if clusters.leaf_diffuse is not None else np.zeros(0, np.float32)),
         res=opt.res, bistatic=opt.bistatic, diffuse=opt.diffuse, w_min=opt.w_min,
         percentile=fit_cfg.percentile, gamma=gamma, background=float(bg), n_frames=n_frames,
         messages=list(clusters.messages) + sorted(warned))

@@ -98,45 +98,75 @@ def gamma_by_stationarity(views: list[SheetView], bg: float, grid: np.ndarray | 
     return float(grid[np.argmin(cost)]), grid, cost
 
 
-def _gamma_pdf(t: np.ndarray, k: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    tt = np.maximum(t, 1e-12)
-    lg = np.vectorize(math.lgamma)(k)
-    logp = (k - 1) * np.log(tt) - tt / theta - k * np.log(theta) - lg
-    return np.where(t > 0, np.exp(logp), 0.0)
+def _gamma_cdf(t: np.ndarray, k: np.ndarray, theta: np.ndarray, terms: int = 120) -> np.ndarray:
+    """Regularised lower incomplete gamma P(k, t / theta) by its power series (broadcast).
 
-
-def shifted_gamma_fit(s: np.ndarray, k_grid: np.ndarray | None = None, theta_grid: np.ndarray | None = None,
-                      n_bins: int = 120) -> tuple[float, float, float]:
-    """Brute-force (k, theta) of s = a (t + 3.4), t ~ Gamma(k, theta), a tied to the mean of s.
-
-    Returns (k, theta, a). The score is the squared difference of the histograms of
-    u = s / mean(s) and of the model's u = (t + 3.4) / (k theta + 3.4).
+    P(k, x) = x^k e^-x / Gamma(k + 1) * sum_n x^n / ((k + 1) ... (k + n)); exact bin
+    masses keep a diverging pdf (k < 1) from putting more than all the mass in a bin.
     """
-    k_grid = np.round(np.arange(0.8, 3.001, 0.02), 3) if k_grid is None else np.asarray(k_grid)
-    theta_grid = np.round(np.arange(1.0, 5.001, 0.02), 3) if theta_grid is None else np.asarray(theta_grid)
+    x = np.maximum(np.asarray(t, np.float64) / theta, 0.0)
+    k = np.broadcast_to(k, x.shape) if np.ndim(k) else np.full(x.shape, float(k))
+    term = np.ones(x.shape)
+    total = np.ones(x.shape)
+    for n in range(1, terms):
+        term = term * x / (k + n)
+        total += term
+    lg = np.vectorize(math.lgamma)(k + 1.0)
+    with np.errstate(divide="ignore"):
+        logp = k * np.log(np.where(x > 0, x, 1.0)) - x - lg + np.log(total)
+    return np.where(x > 0, np.minimum(np.exp(logp), 1.0), 0.0)
+
+
+def _model_hist(k: np.ndarray, theta: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Bin probabilities (..., B) of u = (t + 3.4) / (k theta + 3.4), t ~ Gamma(k, theta)."""
+    m = (k * theta + T_SHIFT)[..., None]
+    cdf = _gamma_cdf(m * edges - T_SHIFT, k[..., None], theta[..., None])
+    return np.diff(cdf, axis=-1)
+
+
+def _blur(edges: np.ndarray, sigma_rel: float) -> np.ndarray:
+    """(B, B) matrix that spreads bin b' over bins b with sigma = sigma_rel * sqrt(u_b'),
+    the sensor noise (shot noise dominated) seen in u."""
+    c = (edges[:-1] + edges[1:]) / 2
+    if sigma_rel <= 0:
+        return np.eye(len(c))
+    sd = sigma_rel * np.sqrt(np.maximum(c, 1e-6))[None, :]
+    G = np.exp(-0.5 * ((c[:, None] - c[None, :]) / sd) ** 2)
+    return G / G.sum(0, keepdims=True)
+
+
+def shifted_gamma_fit(s: np.ndarray, n_bins: int = 80) -> tuple[float, float, float, float]:
+    """Brute-force (k, theta) of s = a (t + 3.4), t ~ Gamma(k, theta), a tied to the mean of s,
+    with the sensor noise as a third searched parameter (its blur of the distribution's
+    sharp lower edge would otherwise read as a larger k).
+
+    Returns (k, theta, a, noise sigma in u at u = 1). The score is the binned likelihood of
+    u = s / mean(s) under the model's u = (t + 3.4) / (k theta + 3.4), blurred.
+    """
     s = np.asarray(s, np.float64)
     s = s[np.isfinite(s)]
     u = s / s.mean()
-    hi = float(np.quantile(u, 0.999))
-    edges = np.linspace(0.0, hi, n_bins + 1)
+    edges = np.linspace(0.0, float(np.quantile(u, 0.999)), n_bins + 1)
     emp = np.histogram(u, edges)[0] / len(u)
-    sub = 8
-    mids = edges[:-1, None] + (np.arange(sub) + 0.5)[None] / sub * (edges[1] - edges[0])
-    K, TH = np.meshgrid(k_grid, theta_grid, indexing="ij")
-    m = K * TH + T_SHIFT
-    best = (np.inf, 0, 0)
-    for i in range(len(k_grid)):
-        mi = m[i][:, None, None]
-        t = mi * mids[None] - T_SHIFT
-        pdf = mi * _gamma_pdf(t, K[i][:, None, None], TH[i][:, None, None])
-        model = pdf.mean(-1) * (edges[1] - edges[0])
-        score = ((model - emp[None]) ** 2).sum(-1)
-        j = int(np.argmin(score))
-        if score[j] < best[0]:
-            best = (float(score[j]), i, j)
-    _, i, j = best
-    k, th = float(k_grid[i]), float(theta_grid[j])
-    return k, th, float(s.mean() / (k * th + T_SHIFT))
+    blurs = {sr: _blur(edges, sr) for sr in np.round(np.arange(0.0, 0.1001, 0.01), 3)}
+
+    def search(k_grid, th_grid, sigmas):
+        K, TH = np.meshgrid(k_grid, th_grid, indexing="ij")
+        model = _model_hist(K, TH, edges)
+        best = (np.inf, 0.0, 0.0, 0.0)
+        for sr in sigmas:
+            q = model @ blurs[sr].T
+            score = -(emp * np.log(np.maximum(q, 1e-9))).sum(-1)
+            i, j = np.unravel_index(np.argmin(score), score.shape)
+            if score[i, j] < best[0]:
+                best = (float(score[i, j]), float(K[i, j]), float(TH[i, j]), float(sr))
+        return best
+
+    _, k, th, sr = search(np.arange(0.8, 3.001, 0.04), np.arange(1.0, 5.001, 0.04), list(blurs))
+    _, k, th, sr = search(np.arange(k - 0.08, k + 0.0801, 0.01), np.arange(th - 0.08, th + 0.0801, 0.01),
+                          [x for x in blurs if abs(x - sr) < 0.015])
+    k, th = round(k, 3), round(th, 3)
+    return k, th, float(s.mean() / (k * th + T_SHIFT)), sr
 
 
 @dataclass
@@ -157,6 +187,6 @@ def calibrate_response(views: list[SheetView], bg: float, max_saturated: float =
     # The nearest clean distance has the best signal to noise for the distribution's shape.
     near = min(round(v.distance_m, 2) for v in clean)
     s = np.concatenate([_s(v, bg, gamma) for v in clean if round(v.distance_m, 2) <= near + 0.05])
-    k, theta, a = shifted_gamma_fit(s)
+    k, theta, a, _ = shifted_gamma_fit(s)
     # s = c^(1/gamma) g and g = (t + 3.4) / 57.7, so a = c^(1/gamma) / 57.7.
     return IrResponse(gamma, k, theta, float((a * T_SCALE) ** gamma))

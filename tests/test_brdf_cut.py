@@ -1,0 +1,189 @@
+from functools import lru_cache
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from appfusion.core.brdf import brdf_cut, hbsab, kmeans
+from appfusion.core.brdf.fit import FitConfig
+from appfusion.core.brdf.fusion import fuse_frame
+from appfusion.core.brdf.refine import reassign
+from appfusion.core.brdf.stage import ReflectanceResult
+from appfusion.core.brdf.ward import ward_brdf
+
+RES = 32
+
+
+def _sphere(n, seed=0):
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[:, 2] = np.abs(d[:, 2]) * 0.9 + 0.1  # upper cap, seen by an orbit from above
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return (0.06 * d).astype(np.float32), d.astype(np.float32)
+
+
+def test_tree_structure():
+    P, N = _sphere(3000)
+    t = brdf_cut.build_tree(P, N, brdf_cut.CutConfig(min_leaf=20))
+    sizes = np.diff(t.leaf_start)
+    assert sizes.min() >= 20 and sizes.max() < 40 and sizes.sum() == 3000
+    assert np.array_equal(np.sort(t.perm), np.arange(3000))
+    np.testing.assert_array_equal(t.leaf_of_point[t.perm], np.repeat(np.arange(t.n_leaves), sizes))
+    inner = np.flatnonzero(t.left >= 0)
+    assert np.all(t.leaf_lo[inner] == t.leaf_lo[t.left[inner]])
+    assert np.all(t.leaf_hi[t.left[inner]] == t.leaf_lo[t.right[inner]])
+    assert np.all(t.leaf_hi[inner] == t.leaf_hi[t.right[inner]])
+    assert t.leaf_lo[0] == 0 and t.leaf_hi[0] == t.n_leaves
+    # Leaves are compact in position: far smaller than the object.
+    spread = [np.ptp(P[t.perm[t.leaf_start[i]:t.leaf_start[i + 1]]], 0).max() for i in range(t.n_leaves)]
+    assert np.median(spread) < 0.03
+    with pytest.raises(ValueError, match="finite"):
+        brdf_cut.build_tree(np.full((10, 3), np.nan), N[:10])
+
+
+def test_node_weights_and_cut_refinement():
+    P, N = _sphere(1000)
+    t = brdf_cut.build_tree(P, N, brdf_cut.CutConfig(min_leaf=30))
+    leaf_w = np.random.default_rng(0).uniform(0, 1, (t.n_leaves, 16)).astype(np.float32)
+    nw = brdf_cut.node_weights(t, leaf_w)
+    np.testing.assert_allclose(nw[0], leaf_w.sum(0), rtol=1e-5)
+    none = brdf_cut.cut_nodes(t, np.zeros(t.n_nodes, bool))
+    assert list(none) == [0]
+    every = brdf_cut.cut_nodes(t, np.ones(t.n_nodes, bool))
+    assert np.array_equal(np.sort(every), np.sort(t.node_of_leaf))
+    # Only the root's left child reliable: the cut is the root's two children.
+    rel = np.zeros(t.n_nodes, bool)
+    rel[t.left[0]] = True
+    assert list(brdf_cut.cut_nodes(t, rel)) == [t.left[0], t.right[0]]
+    # Any cut partitions the leaves.
+    rel = np.random.default_rng(1).random(t.n_nodes) < 0.5
+    cut = brdf_cut.cut_nodes(t, rel)
+    spans = np.concatenate([np.arange(t.leaf_lo[c], t.leaf_hi[c]) for c in cut])
+    assert np.array_equal(spans, np.arange(t.n_leaves))
+
+
+def test_kmeans_masked_distance_and_blobs():
+    x = jnp.asarray([[1.0, 2.0, 0.0]])
+    wx = jnp.asarray([[1.0, 3.0, 0.0]])
+    c = jnp.asarray([[0.0, 0.0, 5.0]])
+    m = jnp.asarray([[1.0, 1.0, 1.0]])
+    # (1 * 1 + 3 * 4) / 4; the third entry is unobserved in x.
+    assert np.isclose(float(kmeans.distances(x, wx, c, m)[0, 0]), 13.0 / 4.0)
+    rng = np.random.default_rng(0)
+    centres = np.array([[0, 0], [5, 0], [0, 5]], np.float32)
+    truth = rng.integers(0, 3, 300)
+    pts = (centres[truth] + rng.normal(0, 0.3, (300, 2))).astype(np.float32)
+    valid = np.ones(300, bool)
+    valid[-20:] = False
+    lab, cc, mm = kmeans.kmeans(jnp.asarray(pts), jnp.ones_like(jnp.asarray(pts)), jnp.asarray(valid),
+                                jax.random.PRNGKey(0), k=3)
+    lab = np.asarray(lab)
+    # One-to-one with the truth on the valid points.
+    conf = np.zeros((3, 3), int)
+    np.add.at(conf, (lab[valid], truth[valid]), 1)
+    assert conf.max(1).sum() == valid.sum() and len(set(conf.argmax(1))) == 3
+
+
+def _gain(rng, n):
+    return (rng.gamma(1.6, 2.8, n) + 3.4) / 57.7
+
+
+@lru_cache(maxsize=None)
+def _scanned(n_frames=60, n_points=4000):
+    """A cap of a sphere, alpha 0.1 where x < 0 and 0.35 where x > 0, seen from an orbit;
+    IR counts from the architecture's sensor model. Returns (tree, leaf_sums, truth)."""
+    P, N = _sphere(n_points)
+    truth = (P[:, 0] > 0).astype(int)
+    alpha = np.where(truth == 1, 0.35, 0.1).astype(np.float32)
+    cfg = brdf_cut.CutConfig(min_leaf=16, min_weight=100.0)
+    tree = brdf_cut.build_tree(P, N, cfg)
+    rng = np.random.default_rng(5)
+    sums = jnp.asarray(hbsab.empty(tree.n_leaves, RES))
+    F = jnp.asarray(hbsab.local_frames(N))
+    e_off = np.array([0.075, 0.0, 0.0])
+    for f in range(n_frames):
+        az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(10, 85))
+        cam = 0.5 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        # The emitter 7.5 cm to the camera's side (its x axis, horizontal).
+        x_ax = np.array([-np.sin(az), np.cos(az), 0.0])
+        em = cam + e_off[0] * x_ax
+        wo = cam - P
+        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+        wi = em - P
+        d_e = np.linalg.norm(wi, axis=1)
+        wi /= d_e[:, None]
+        seen = (N * wo).sum(1) > 0.1
+        ci = np.clip((N * wi).sum(1), 0, None)
+        # the local frame makes the BRDF independent of the point's orientation
+        loc = np.asarray(F)
+        wil, wol = np.einsum("nij,nj->ni", loc, wi), np.einsum("nij,nj->ni", loc, wo)
+        fr = np.asarray(ward_brdf(0.3, 0.15, jnp.asarray(alpha), jnp.asarray(wil), jnp.asarray(wol)))
+        x = _gain(rng, len(P)) * ci * np.pi * fr / d_e**2
+        counts = np.clip(np.rint(8 + 700 * x**0.9 + rng.normal(0, 1, len(P))), 0, 1023).astype(np.float32)
+        idx = np.flatnonzero(seen)
+        m = len(idx)
+        idx_p = np.zeros(len(P), np.int32)
+        cnt_p = np.zeros(len(P), np.float32)
+        idx_p[:m], cnt_p[:m] = idx, counts[idx]
+        sums = fuse_frame(sums, jnp.asarray(P), F, jnp.asarray(tree.leaf_of_point), jnp.asarray(idx_p),
+                          jnp.asarray(cnt_p), jnp.asarray(np.arange(len(P)) < m), jnp.asarray(cam, jnp.float32),
+                          jnp.asarray(em, jnp.float32), jnp.float32(8.0), jnp.float32(0.9),
+                          res=RES, min_cos=0.15, bistatic=True)
+    return tree, np.asarray(sums), truth, cfg
+
+
+def _accuracy(labels, truth):
+    conf = np.zeros((labels.max() + 1, 2))
+    np.add.at(conf, (labels, truth), 1)
+    return conf.max(1).sum() / len(truth), conf.argmax(1)
+
+
+def test_refresh_clusters_and_fits_synthetic_scan():
+    tree, sums, truth, cfg = _scanned()
+    fc = FitConfig(w_min=2.0, diffuse="fit", bistatic=True)
+    cl = brdf_cut.refresh(tree, sums, 2, cfg, fc)
+    acc, which = _accuracy(cl.labels, truth)
+    assert cl.k == 2 and acc > 0.9
+    want = np.array([0.1, 0.35])[which]
+    assert np.all(np.abs(cl.alpha - want) / want < 0.1), (cl.alpha, want)
+    assert np.all(cl.ok) and np.all(cl.alpha_sigma > 0)
+    # A warm-started refresh keeps the label colours.
+    again = brdf_cut.refresh(tree, sums, 2, cfg, fc, prev=cl)
+    assert (again.labels == cl.labels).mean() > 0.95
+    # More clusters than reliable regions: reduced, with a message (leaves outside one
+    # small subtree wiped, so only a few nodes stay reliable).
+    sub = tree.left[tree.left[tree.left[0]]]
+    part = sums.copy()
+    part[: tree.leaf_lo[sub]] = 0
+    part[tree.leaf_hi[sub]:] = 0
+    few = brdf_cut.refresh(tree, part, 16, cfg, fc)
+    assert few.k < 16 and any("instead of 16" in m for m in few.messages)
+
+
+def test_unscanned_object_says_where_to_scan():
+    P, N = _sphere(500)
+    tree = brdf_cut.build_tree(P, N, brdf_cut.CutConfig(min_leaf=16))
+    cl = brdf_cut.refresh(tree, hbsab.empty(tree.n_leaves, RES), 3, brdf_cut.CutConfig(min_leaf=16), FitConfig())
+    assert not cl.ok.any() and any("keep scanning" in m and "around (" in m for m in cl.messages)
+
+
+def test_manual_refinement_refits_without_rescanning():
+    tree, sums, truth, cfg = _scanned()
+    fc = FitConfig(w_min=2.0, diffuse="fit", bistatic=True)
+    cl = brdf_cut.refresh(tree, sums, 1, cfg, fc)  # one cluster: a mixture of both alphas
+    res = ReflectanceResult(labels=cl.labels, alpha=cl.alpha, alpha_sigma=cl.alpha_sigma, fit_rms=cl.rms,
+                            n_samples=cl.n_samples, fit_ok=cl.ok, rho_s_ir=cl.rho_s, diffuse_ir=cl.diffuse,
+                            leaf_sums=sums, leaf_of_point=tree.leaf_of_point, leaf_diffuse=cl.leaf_diffuse,
+                            res=RES, bistatic=True, diffuse="fit", w_min=2.0)
+    assert 0.1 < float(cl.alpha[0]) < 0.35
+    # Paint the rough half into a new cluster: both halves get their own alpha back.
+    out = reassign(res, np.flatnonzero(truth == 1), 1)
+    assert len(out.alpha) == 2 and np.all(out.fit_ok)
+    assert abs(out.alpha[0] - 0.1) / 0.1 < 0.15 and abs(out.alpha[1] - 0.35) / 0.35 < 0.15
+    assert np.array_equal(res.labels, cl.labels)  # the input is untouched
+    with pytest.raises(ValueError, match="cluster=5"):
+        reassign(res, [0], 5)
+    with pytest.raises(ValueError, match="point_ids"):
+        reassign(res, [10**7], 0)
