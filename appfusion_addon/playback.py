@@ -50,11 +50,11 @@ class _Stream:
     """One live stream: a reader thread filling a bounded buffer, and its single consumer."""
 
     def __init__(self, frames: Iterator[Frame], rate: float | None, capacity: int, stats: FeedStats,
-                 observer: Callable[[Frame], None] | None):
+                 observer: Callable[[Frame], None] | None, stop_evt: threading.Event):
         self.rate, self.capacity, self.stats, self.observer = rate, capacity, stats, observer
         self.buf: deque[Frame] = deque()
         self.cv = threading.Condition()
-        self.stop_evt = threading.Event()
+        self.stop_evt = stop_evt
         self.done = False
         self.error: BaseException | None = None
         self._frames = frames
@@ -144,6 +144,7 @@ class FeedSource:
         self.stats = FeedStats()
         self._armed: str | None = None
         self._stream: _Stream | None = None
+        self._finish_evt = threading.Event()
         self._archive: FrameSource | None = None
 
     @property
@@ -164,19 +165,22 @@ class FeedSource:
         """The next frames() call of ``stage`` that asks for depth becomes the live stream."""
         self.end_stream()
         self._armed = stage
+        self._finish_evt = threading.Event()
         self.stats = FeedStats()
 
     def ready(self) -> bool:
-        """True when the next frame of the live stream is buffered (or the stream has ended,
-        or there is none): a frames() consumer will not wait."""
-        if self._stream is not None:
-            return self._stream.ready()
-        return not (self._armed and self.is_device)
+        """True when the next frame of the live stream is buffered, or the stream has ended: a
+        frames() consumer will not wait. Before the stage has asked for its frames it is True
+        too (the stage must run to ask; its first frame may then take a frame period)."""
+        return self._stream is None or self._stream.ready()
 
     def finish(self) -> None:
-        """Stop capturing: the stage gets what is buffered, then the end of its frames."""
+        """Stop capturing: the stage gets what is buffered (and what a device has recorded), then
+        the end of its frames; also when the stage has not asked for them yet."""
+        self._finish_evt.set()
         if self._stream is not None:
-            self._stream.stop()
+            with self._stream.cv:
+                self._stream.cv.notify_all()
 
     def end_stream(self, join_s: float = 1.0) -> None:
         """Stop the live stream and forget it (cancel)."""
@@ -194,10 +198,26 @@ class FeedSource:
                start: int = 0) -> Iterator[Frame]:
         if self._armed is not None and phase in (self._armed, None) and (streams is None or "depth" in streams):
             self._armed = None
-            self._stream = _Stream(self.inner.frames(phase, streams, start), self.rate, self.capacity,
-                                   self.stats, self.observer)
+            # finishing a recording or the virtual Kinect stops at once (later frames are "not
+            # captured yet"); finishing a device first serves what it has already recorded
+            stop_evt = threading.Event() if self.is_device else self._finish_evt
+            it = (self._device_frames(phase, streams, stop_evt) if self.is_device
+                  else self.inner.frames(phase, streams, start))
+            self._stream = _Stream(it, self.rate, self.capacity, self.stats, self.observer, stop_evt)
             return self._stream.consume()
         return self._reread(phase, streams, start)
+
+    def _device_frames(self, phase, streams, stop_evt: threading.Event) -> Iterator[Frame]:
+        """A device's frames until the capture is finished, the device stops or it is unplugged
+        (DeviceGone from the LiveSource). Short waits, so that finishing never hangs on a
+        sensor that has gone quiet."""
+        finish = self._finish_evt
+        while not (stop_evt.is_set() or finish.is_set()):
+            yield from self.inner.frames(phase, streams, 0, timeout_s=0.1)
+            if not self.inner.device.streams:
+                break
+        if not stop_evt.is_set():
+            yield from self.inner.frames(phase, streams, 0, timeout_s=0.1)   # what is left, or its error
 
     def _reread(self, phase, streams, start) -> Iterator[Frame]:
         if not self.is_device:
