@@ -57,5 +57,9 @@ def read_exr(path: str | Path) -> np.ndarray:
             if len(ch) == 1:
                 return np.asarray(next(iter(ch.values())).pixels, np.float32)
             raise ValueError(f"{path}: expected an RGB or single-channel EXR, found channels {sorted(ch)}")
-    except (RuntimeError, OSError) as e:
+    except ValueError as e:
+        if str(path) in str(e):
+            raise
+        raise ValueError(f"{path}: not a readable EXR file ({e})") from e
+    except (RuntimeError, OSError, TypeError) as e:
         raise ValueError(f"{path}: not a readable EXR file ({e})") from e
