@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import RecordingError
 from .writer import RecordingWriter, default_meta
 
 FRAME_RE = re.compile(r"^frame-(\d{6})\.depth\.png$")
@@ -26,6 +27,8 @@ def is_7scenes(src: Path) -> bool:
 
 
 def _read_matrix(p: Path, shape: tuple[int, int]) -> np.ndarray:
+    if not p.is_file():
+        raise ValueError(f"{p}: missing")
     try:
         m = np.loadtxt(p, dtype=np.float64)
     except ValueError as e:
@@ -60,9 +63,12 @@ def import_7scenes(src: str | Path, out: str | Path, overwrite: bool = False, fp
     if first is None:
         raise ValueError(f"{src / f'frame-{ids[0]:06d}.depth.png'}: unreadable")
     h, w = first.shape[:2]
-    meta = default_meta(device={"kind": "rgbd-folder", "model": "7-scenes", "serial": "", "source": "import"},
-                        depth_encoding="depth-mm", depth_K=K, rgb_K=K, rgb_encoding="rgb", rgb_transfer="srgb",
-                        T_depth_rgb=np.eye(4), phases=[{"name": phase}])
+    try:
+        meta = default_meta(device={"kind": "rgbd-folder", "model": "7-scenes", "serial": "", "source": "import"},
+                            depth_encoding="depth-mm", depth_K=K, rgb_K=K, rgb_encoding="rgb",
+                            rgb_transfer="srgb", T_depth_rgb=np.eye(4), phases=[{"name": phase}])
+    except RecordingError as e:   # K is the only field taken from the source
+        raise ValueError(f"{src / 'camera-intrinsics.txt'}: {e.message}") from e
     meta["depth"].update(width=w, height=h)
     meta["rgb"].update(width=w, height=h)
     meta["import"] = {"format": "7scenes", "source": str(src), "frames": len(ids),

@@ -89,7 +89,11 @@ def registration_from_device_json(p: Path) -> dict | None:
 def import_fakenect(src: str | Path, out: str | Path, overwrite: bool = False, phase: str = "geometry") -> Path:
     src, out = Path(src), Path(out)
     entries = []
-    for n, line in enumerate((src / "INDEX.txt").read_text().splitlines(), 1):
+    try:
+        index = (src / "INDEX.txt").read_text()
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{src / 'INDEX.txt'}: not a text file ({e})") from e
+    for n, line in enumerate(index.splitlines(), 1):
         name = line.strip()
         if not name:
             continue

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..frames import STREAMS, Frame
 from .errors import RecordingError
-from .validate import check_image, load_meta, parse_frames_index
+from .validate import NPZ_ERRORS, _int, _matrix, check_image, load_meta, parse_frames_index
 
 _LINE_KEYS = ("i", "t", "phase", "stream", "file")
 
@@ -38,28 +38,35 @@ class GroundTruth:
             return None
         try:
             return json.loads(p.read_text())
-        except json.JSONDecodeError as e:
-            raise RecordingError(f"not valid JSON ({e.msg})", p, e.lineno) from e
+        except ValueError as e:   # JSONDecodeError, UnicodeDecodeError, integers over the digit limit
+            raise RecordingError(f"not valid JSON ({getattr(e, 'msg', e)})", p, getattr(e, "lineno", None)) from e
 
     def npz(self, name: str) -> dict[str, np.ndarray] | None:
         """Any npz file of the folder as a dict of arrays, or None."""
         p = self._path(name)
         if p is None:
             return None
-        with np.load(p, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        except NPZ_ERRORS as e:
+            raise RecordingError(f"not a readable npz ({e})", p) from e
 
     def jsonl(self, name: str) -> list[dict] | None:
         p = self._path(name)
         if p is None:
             return None
+        try:
+            text = p.read_text()
+        except ValueError as e:
+            raise RecordingError(f"not UTF-8 text ({e})", p) from e
         out = []
-        for n, line in enumerate(p.read_text().split("\n"), 1):
+        for n, line in enumerate(text.split("\n"), 1):
             if line.strip():
                 try:
                     out.append(json.loads(line))
-                except json.JSONDecodeError as e:
-                    raise RecordingError(f"malformed JSON ({e.msg})", p, n) from e
+                except ValueError as e:
+                    raise RecordingError(f"malformed JSON ({getattr(e, 'msg', e)})", p, n) from e
         return out
 
     @cached_property
@@ -68,7 +75,14 @@ class GroundTruth:
         rows = self.jsonl("poses.jsonl")
         if rows is None:
             return None
-        return {int(r["i"]): np.asarray(r["T_board_depth"], np.float64) for r in rows}
+        out = {}
+        for k, r in enumerate(rows):
+            T = _matrix(r.get("T_board_depth"), 4, 4) if isinstance(r, dict) else None
+            if T is None or not _int(r.get("i")):
+                raise RecordingError(f"pose {k + 1} needs an integer i and a 4x4 T_board_depth, got {r!r:.80}",
+                                     self._path("poses.jsonl"))
+            out[r["i"]] = T
+        return out
 
     @cached_property
     def object(self) -> dict[str, np.ndarray] | None:
@@ -87,7 +101,10 @@ class GroundTruth:
             return None
         from ..exr import read_exr
 
-        return read_exr(p)
+        try:
+            return read_exr(p)
+        except ValueError as e:   # read_exr does not always name the file
+            raise RecordingError(f"not a readable EXR ({e})", p) from e
 
     @cached_property
     def ball(self) -> dict | None:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import math
 import sys
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -23,11 +25,18 @@ RGB_ENCODINGS = ("bayer-grbg", "rgb")
 TRANSFERS = ("linear", "srgb")
 DISPARITY_MAX = 2047
 GROUNDTRUTH_REQUIRED = ("poses.jsonl", "object.npz", "materials.json")
+# What np.load raises on a damaged npz (zip members are read lazily, so also while indexing).
+NPZ_ERRORS = (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
 OBJECT_KEYS = ("vertices", "faces", "rho_d", "rho_s", "alpha", "cluster")
 
 
 def _num(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    if not isinstance(x, (int, float)) or isinstance(x, bool):
+        return False
+    try:
+        return math.isfinite(x)
+    except OverflowError:     # a JSON integer too large for a float
+        return False
 
 
 def _int(x) -> bool:
@@ -179,7 +188,7 @@ def load_meta(rec: str | Path) -> dict:
         raise RecordingError("missing (not an AppFusion recording folder?)", p)
     try:
         meta = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    except ValueError as e:   # JSONDecodeError, UnicodeDecodeError, integers over the digit limit
         line = getattr(e, "lineno", None)
         raise RecordingError(f"not valid JSON ({e})", p, line) from e
     problems = check_meta(meta, str(p))
@@ -251,11 +260,11 @@ def parse_frames_index(rec: str | Path, meta: dict) -> tuple[list[dict], list[Re
             continue
         try:
             f = json.loads(line)
-        except json.JSONDecodeError as e:
+        except ValueError as e:   # JSONDecodeError, or an integer over Python's digit limit
             if n == len(lines):  # no newline after it: the write was cut off
                 warnings.append(f"{name} line {n}: cut-off last line ignored ({len(line)} bytes)")
             else:
-                problems.append(RecordingError(f"malformed JSON ({e.msg})", name, n))
+                problems.append(RecordingError(f"malformed JSON ({getattr(e, 'msg', e)})", name, n))
             continue
         bad = check_frame_entry(f, n, name, meta, entries[-1] if entries else None)
         if bad:
@@ -293,13 +302,17 @@ def check_image(img: np.ndarray | None, stream: str, meta: dict, file: str) -> l
 def _check_jsonl_poses(p: Path, frame_ids: set[int]) -> list[RecordingError]:
     out = []
     seen: set[int] = set()
-    for n, line in enumerate(p.read_text().split("\n"), 1):
+    try:
+        text = p.read_text()
+    except ValueError as e:
+        return [RecordingError(f"not UTF-8 text ({e})", p)]
+    for n, line in enumerate(text.split("\n"), 1):
         if not line.strip():
             continue
         try:
             rec = json.loads(line)
-        except json.JSONDecodeError as e:
-            out.append(RecordingError(f"malformed JSON ({e.msg})", p, n))
+        except ValueError as e:
+            out.append(RecordingError(f"malformed JSON ({getattr(e, 'msg', e)})", p, n))
             continue
         i = rec.get("i") if isinstance(rec, dict) else None
         if not _int(i):
@@ -373,14 +386,17 @@ def check_groundtruth(rec: str | Path, meta: dict, entries: list[dict]) -> list[
             mats = json.loads((gt / "materials.json").read_text())
             out += check_materials(mats, str(gt / "materials.json"))
             n_mat = len(mats) if isinstance(mats, list) else None
-        except json.JSONDecodeError as e:
-            out.append(RecordingError(f"not valid JSON ({e.msg})", gt / "materials.json", e.lineno))
+        except ValueError as e:
+            out.append(RecordingError(f"not valid JSON ({getattr(e, 'msg', e)})", gt / "materials.json",
+                                      getattr(e, "lineno", None)))
     if (gt / "object.npz").is_file():
         try:
             with np.load(gt / "object.npz", allow_pickle=False) as z:
-                out += check_object({k: z[k] for k in z.files}, str(gt / "object.npz"), n_mat)
-        except (ValueError, OSError) as e:
+                arrays = {k: z[k] for k in z.files}
+        except NPZ_ERRORS as e:
             out.append(RecordingError(f"not a readable npz ({e})", gt / "object.npz"))
+        else:
+            out += check_object(arrays, str(gt / "object.npz"), n_mat)
     env_phase = any(isinstance(p, dict) and p.get("target") == "mirror-ball" for p in meta.get("phases", []))
     if (gt / "ball.json").is_file() or env_phase:
         out += _check_ball(gt / "ball.json")
@@ -404,8 +420,8 @@ def _check_ball(p: Path) -> list[RecordingError]:
         return [RecordingError("missing (the recording has a mirror-ball phase)", p)]
     try:
         b = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        return [RecordingError(f"not valid JSON ({e.msg})", p, e.lineno)]
+    except ValueError as e:
+        return [RecordingError(f"not valid JSON ({getattr(e, 'msg', e)})", p, getattr(e, "lineno", None))]
     c = b.get("center_board_m") if isinstance(b, dict) else None
     if not (isinstance(c, list) and len(c) == 3 and all(_num(x) for x in c)):
         return [RecordingError(f"center_board_m must be 3 numbers, got {c!r}", p)]
