@@ -35,6 +35,25 @@ def ate_rmse_m(T_est: np.ndarray, T_gt: np.ndarray, align: bool = True) -> float
     return float(np.sqrt(np.mean(np.sum((p_est - p_gt) ** 2, axis=1))))
 
 
+def board_symmetry(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
+    """The quarter turn about the board's z that best maps estimated poses onto the truth.
+
+    Four identical circles on a square leave the board frame defined only up to a
+    multiple of 90 degrees about z (which circle is "circle 1" depends on where the scan
+    starts), so comparisons against ground truth first remove that symmetry.
+    T_est, T_gt: (M, 4, 4). Returns the (4, 4) rotation R_z(k * 90 deg) to apply on the left.
+    """
+    best, best_err = np.eye(4), np.inf
+    for k in range(4):
+        c, s_ = np.cos(k * np.pi / 2), np.sin(k * np.pi / 2)
+        R = np.eye(4)
+        R[:2, :2] = [[c, -s_], [s_, c]]
+        err = np.sum((np.einsum("ij,mj->mi", R[:3, :3], T_est[:, :3, 3]) - T_gt[:, :3, 3]) ** 2)
+        if err < best_err:
+            best, best_err = R, err
+    return best
+
+
 def best_label_matching(labels: np.ndarray, truth: np.ndarray, k_est: int, k_true: int) -> tuple[dict, float]:
     """The estimated-to-true cluster mapping that maximises agreement, and that agreement.
 

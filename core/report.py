@@ -10,9 +10,9 @@ from . import accuracy
 
 # Targets the issues set, shown beside each figure.
 TARGETS = {
-    "ate_m": ("<=", 0.005), "board_translation_m": ("<=", 0.002),
+    "ate_m": ("<=", 0.005), "surface_mean_m": ("<=", 0.002), "board_translation_m": ("<=", 0.002),
     "label_accuracy": (">=", 0.95), "alpha_rel_err_max": ("<=", 0.05),
-    "rho_d_rmse": ("<=", 0.03), "rho_s_rel_err_max": ("<=", 0.15),
+    "rho_d_rmse_max": ("<=", 0.03), "rho_s_rel_err_max": ("<=", 0.15),
 }
 
 
@@ -53,39 +53,73 @@ def frame_counts(src) -> dict:
 
 
 def accuracy_figures(results: dict, gt, meta: dict) -> dict:
-    """Figures for each stage that ran, against the recording's ground truth."""
+    """Figures for each stage that ran, against the recording's ground truth.
+
+    The board frame is defined only up to a quarter turn about z (four identical circles),
+    so the estimate is first rotated by the quarter turn that best fits the true poses.
+    """
     out: dict = {}
     geo = results.get("geometry")
-    poses = gt.poses() if callable(getattr(gt, "poses", None)) else getattr(gt, "poses", None)
+    poses = _get(gt, "poses")
+    S = np.eye(4)
     if geo is not None and poses:
-        ids = [i for i in geo.frame_ids.tolist() if int(i) in poses]
-        if len(ids) >= 3:
-            sel = np.isin(geo.frame_ids, ids)
+        sel = np.array([int(i) in poses for i in geo.frame_ids], bool)
+        if sel.sum() >= 3:
             T_gt = np.stack([poses[int(i)] for i in geo.frame_ids[sel]])
-            out["ate_m"] = accuracy.ate_rmse_m(geo.T_board_depth[sel], T_gt, align=not geo.board_found)
-    obj = gt.object() if callable(getattr(gt, "object", None)) else getattr(gt, "object", None)
+            T_est = geo.T_board_depth[sel]
+            if geo.board_found:
+                S = accuracy.board_symmetry(T_est, T_gt)
+            out["ate_m"] = accuracy.ate_rmse_m(S @ T_est, T_gt, align=not geo.board_found)
+    obj = _get(gt, "object")
+    if obj is None or geo is None:
+        return out
+    points = np.asarray(geo.points_board, np.float64) @ S[:3, :3].T
+    if len(getattr(geo, "mesh_vertices_board", ())):
+        mesh_v = np.asarray(geo.mesh_vertices_board, np.float64) @ S[:3, :3].T
+        out["surface_mean_m"] = surface_distance_m(mesh_v, obj["vertices"], obj["faces"])
     refl = results.get("reflectance")
-    if obj is not None and geo is not None and refl is not None:
-        truth = _nearest_vertex_values(geo.points_board, obj["vertices"], obj["cluster"])
-        k_true = int(obj["cluster"].max()) + 1
-        mapping, acc = accuracy.best_label_matching(refl.labels, truth, len(refl.alpha), k_true)
-        out["label_accuracy"] = acc
-        alpha_true = np.array([obj["alpha"][obj["cluster"] == c].mean() for c in range(k_true)])
-        rel = [float(accuracy.relative_error(refl.alpha[e], alpha_true[t])) for e, t in mapping.items()]
-        out["alpha_rel_err"] = rel
-        out["alpha_rel_err_max"] = max(rel) if rel else None
-        alb = results.get("albedo")
-        if alb is not None:
-            rho_d_true = _nearest_vertex_values(geo.points_board, obj["vertices"], obj["rho_d"])
-            seen = alb.seen_count >= 5
-            if seen.any():
-                out["rho_d_rmse"] = np.sqrt(((alb.rho_d[seen] - rho_d_true[seen]) ** 2).mean(0)).tolist()
-            rs_true = np.array([obj["rho_s"][obj["cluster"] == c].mean(0) for c in range(k_true)])
-            rel_s = [float(np.max(accuracy.relative_error(alb.rho_s[e], rs_true[t]))) for e, t in mapping.items()
-                     if np.max(rs_true[t]) > 0]
-            out["rho_s_rel_err"] = rel_s
-            out["rho_s_rel_err_max"] = max(rel_s) if rel_s else None
+    if refl is None:
+        return out
+    truth = _nearest_vertex_values(points, obj["vertices"], obj["cluster"])
+    k_true = int(obj["cluster"].max()) + 1
+    mapping, acc = accuracy.best_label_matching(refl.labels, truth, len(refl.alpha), k_true)
+    out["label_accuracy"] = acc
+    alpha_true = np.array([obj["alpha"][obj["cluster"] == c].mean() for c in range(k_true)])
+    rel = [float(accuracy.relative_error(refl.alpha[e], alpha_true[t])) for e, t in mapping.items()
+           if alpha_true[t] > 0]
+    out["alpha"] = [float(a) for a in refl.alpha]
+    out["alpha_rel_err"] = rel
+    out["alpha_rel_err_max"] = max(rel) if rel else None
+    alb = results.get("albedo")
+    if alb is not None:
+        rho_d_true = _nearest_vertex_values(points, obj["vertices"], obj["rho_d"])
+        seen = alb.seen_count >= 5
+        if seen.any():
+            rmse = np.sqrt(((alb.rho_d[seen] - rho_d_true[seen]) ** 2).mean(0))
+            out["rho_d_rmse"] = rmse.tolist()
+            out["rho_d_rmse_max"] = float(rmse.max())
+        rs_true = np.array([obj["rho_s"][obj["cluster"] == c].mean(0) for c in range(k_true)])
+        rel_s = [float(np.max(accuracy.relative_error(alb.rho_s[e], rs_true[t]))) for e, t in mapping.items()
+                 if np.max(rs_true[t]) > 0]
+        out["rho_s_rel_err"] = rel_s
+        out["rho_s_rel_err_max"] = max(rel_s) if rel_s else None
     return out
+
+
+def _get(gt, name: str):
+    v = getattr(gt, name, None)
+    return v() if callable(v) else v
+
+
+def surface_distance_m(vertices: np.ndarray, true_vertices: np.ndarray, true_faces: np.ndarray) -> float:
+    """Mean distance from the fused mesh's vertices to the true surface, metres."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(true_vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(true_faces, np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(np.asarray(vertices, np.float32))).numpy()
+    return float(d.mean())
 
 
 def _nearest_vertex_values(points: np.ndarray, vertices: np.ndarray, values: np.ndarray) -> np.ndarray:

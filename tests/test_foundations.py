@@ -120,3 +120,13 @@ def test_label_matching():
     est = np.array([2, 2, 0, 0, 1, 0])
     mapping, acc = accuracy.best_label_matching(est, truth, 3, 3)
     assert mapping == {2: 0, 0: 1, 1: 2} and acc == pytest.approx(5 / 6)
+
+
+def test_board_symmetry_removes_a_quarter_turn():
+    rng = np.random.default_rng(4)
+    T = np.tile(np.eye(4), (6, 1, 1))
+    T[:, :3, 3] = rng.normal(size=(6, 3))
+    Rz = np.eye(4)
+    Rz[:2, :2] = [[0, 1], [-1, 0]]  # the estimate's "circle 1" is the truth's circle 2
+    S = accuracy.board_symmetry(Rz @ T, T)
+    assert accuracy.ate_rmse_m(S @ Rz @ T, T, align=False) < 1e-12
