@@ -13,6 +13,8 @@ The packet's flag must agree with its grid slot (slot 0 = SOF, last slot = EOF, 
   suspects in a row, or a start-of-frame packet that disagrees, mean the grid is no longer
   trustworthy: the open frames are dropped (counted in ``frames_dropped_before`` of the
   next delivered frame and in the stats) and assembly resynchronises at the next SOF.
+  Frames that went by entirely while unsynced (a burst took their start packet) are counted
+  too, from the device timestamps and the frame period learnt from consecutive frames.
 """
 from __future__ import annotations
 
@@ -91,6 +93,11 @@ class FrameAssembler:
         self._delivered_upto = -1   # highest frame number delivered or dropped
         self._suspect = 0
         self._dropped_pending = 0
+        # Frames lost while unsynced (their start packet gone) are counted from the device
+        # clock: the frame period is learnt from consecutive frames, never assumed.
+        self._period: int | None = None
+        self._last_ts: int | None = None       # device timestamp of the last frame delivered or dropped
+        self._last_fno: int | None = None
 
     # -- public -------------------------------------------------------------------------
     def feed(self, pkt: bytes | memoryview) -> None:
@@ -109,7 +116,7 @@ class FrameAssembler:
             if kind != SOF:
                 st.unsynced += 1
                 return
-            self._sync(seq)
+            self._sync(seq, ts)
             self._place(0, 0, pkt, ts, kind, 1)
             return
         d = ((seq - self._seq + 128) & 0xFF) - 128
@@ -126,7 +133,7 @@ class FrameAssembler:
                 self._drop_open()
                 self._synced = False
                 if kind == SOF:
-                    self._sync(seq)
+                    self._sync(seq, ts)
                     self._place(0, 0, pkt, ts, kind, 1)
             return
         self._suspect = 0
@@ -144,7 +151,14 @@ class FrameAssembler:
             self._deliver(k)
 
     # -- internals ----------------------------------------------------------------------
-    def _sync(self, seq: int) -> None:
+    def _sync(self, seq: int, ts: int) -> None:
+        if self._period and self._last_ts is not None:
+            # frames whose every packet we ignored since the last one we know of
+            gap = round(((ts - self._last_ts) & 0xFFFFFFFF) / self._period) - 1
+            if 0 < gap < 0x8000_0000 // self._period:
+                self.stats.dropped_frames += gap
+                self._dropped_pending += gap
+        self._last_fno = None
         self._synced = True
         self._seq, self._abs = seq, 0
         self._open.clear()
@@ -190,7 +204,17 @@ class FrameAssembler:
         n = len(self._open)
         self.stats.dropped_frames += n
         self._dropped_pending += n
+        for fno in sorted(self._open):
+            self._known(fno, self._open[fno].ts)
         self._open.clear()
+
+    def _known(self, fno: int, ts: int) -> None:
+        """A frame is done with (delivered or dropped): learn the frame period from it."""
+        if self._last_fno is not None and fno == self._last_fno + 1 and self._last_ts is not None:
+            step = (ts - self._last_ts) & 0xFFFFFFFF
+            if 0 < step < 0x8000_0000:
+                self._period = step
+        self._last_fno, self._last_ts = fno, ts
 
     def _deliver(self, fno: int) -> None:
         fr = self._open.pop(fno)
@@ -199,6 +223,7 @@ class FrameAssembler:
         out = AssembledFrame(self.mode.stream, bytes(fr.buf), fr.ts, self.clock(), lost, fr.short,
                              self._dropped_pending)
         self._dropped_pending = 0
+        self._known(fno, fr.ts)
         self._delivered_upto = max(self._delivered_upto, fno)
         st.frames += 1
         st.lost_packets += lost

@@ -72,7 +72,7 @@ class LiveSource:
         self.path = Path(out)
         self.phase = phase
         self.writer = RecordingWriter(self.path, self.meta, overwrite=overwrite)
-        self.recorder = Recorder(self.writer, self._written, queue_size)
+        self.recorder = Recorder(self.writer, self._written, queue_size, on_error=self._device_error)
         self._pairer = _Pairer(self._submit)
         self._out: deque = deque()
         self._memory_frames = memory_frames
@@ -137,7 +137,7 @@ class LiveSource:
             self._read_accel()
 
     def _device_error(self, err: Exception) -> None:
-        # The device is gone: write what arrived, then let frames() raise.
+        # The device is gone (or the disk failed): write what can be, then let frames() raise.
         threading.Thread(target=self._finish, daemon=True, name="kinect-finish").start()
 
     def _finish(self) -> None:
@@ -181,6 +181,11 @@ class LiveSource:
             if fr.i < start or (phase and fr.phase != phase) or (streams and fr.stream not in streams):
                 continue
             yield fr
+        werr = self.recorder.error
+        if werr is not None:
+            raise OSError(f"writing the recording failed: {werr}. Capture stopped; {self.path} is a valid "
+                          f"recording of the {self.recorder.stats.written} frames written before that. "
+                          "Free disk space (or choose another data folder) and start a new capture") from werr
         err = self.device.error
         if err is not None:
             raise DeviceGone(f"the Kinect stream ended: {err}. {self.path} is a valid recording of the "

@@ -4,7 +4,8 @@ The stream thread calls :meth:`Recorder.submit`, which never blocks: when the qu
 (the disk fell behind) the frame is counted as dropped, and the next frame accepted on that
 stream carries ``dropped_frames_before`` in its frames.jsonl line. Only after a frame's PNG
 and line are on disk is it handed to ``on_written`` (the pipeline), so whatever the pipeline
-sees is already recorded.
+sees is already recorded. The first failed write (a full or vanished disk) stops the
+recorder: nothing more is appended, ``on_error`` is told, and the recording stays valid.
 """
 from __future__ import annotations
 
@@ -45,13 +46,16 @@ _STOP = object()
 class Recorder:
     """Owns a RecordingWriter on its own thread."""
 
-    def __init__(self, writer, on_written: Callable[[Frame], None] | None = None, queue_size: int = 64):
+    def __init__(self, writer, on_written: Callable[[Frame], None] | None = None, queue_size: int = 64,
+                 on_error: Callable[[Exception], None] | None = None):
         self.writer = writer
         self.on_written = on_written
+        self.on_error = on_error
         self.stats = RecorderStats()
         self.error: Exception | None = None
         self._q: queue.Queue = queue.Queue(maxsize=queue_size)
         self._dropped_since: dict[str, int] = {}
+        self._carried: dict[str, int] = {}     # drops the dropped frames themselves announced
         self._lock = threading.Lock()
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="kinect-recorder", daemon=True)
@@ -71,9 +75,14 @@ class Recorder:
                     if n:   # the first frame accepted after a gap says how many are missing
                         item.extra["dropped_frames_before"] = item.extra.get("dropped_frames_before", 0) + n
                         del self._dropped_since[item.stream]
+                    carried = self._carried.pop(item.stream, 0)
+                    if carried:
+                        item.extra["frames_dropped_before"] = item.extra.get("frames_dropped_before", 0) + carried
                     return True
             self.stats.dropped += 1
             self._dropped_since[item.stream] = self._dropped_since.get(item.stream, 0) + 1
+            # a dropped frame's own note (frames the assembler lost before it) moves to the next
+            self._carried[item.stream] = self._carried.get(item.stream, 0) + item.extra.get("frames_dropped_before", 0)
             return False
 
     @property
@@ -85,14 +94,19 @@ class Recorder:
             item = self._q.get()
             if item is _STOP:
                 return
+            if self.error is not None:
+                # after a failed write nothing more is appended, so the recording stays valid
+                self.stats.dropped += 1
+                continue
             try:
                 image = item.decode(item.payload) if item.decode else np.asarray(item.payload)
                 extra = dict(item.extra)
                 i = self.writer.write_frame(item.stream, item.phase, item.t, image, **extra)
             except Exception as e:   # a full disk must not kill the stream thread
                 self.stats.failed += 1
-                if self.error is None:
-                    self.error = e
+                self.error = e
+                if self.on_error is not None:
+                    self.on_error(e)
                 continue
             self.stats.written += 1
             if self.on_written is not None:
