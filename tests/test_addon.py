@@ -113,3 +113,28 @@ def test_stage_out_of_order_is_refused(empty_scene, blender, tmp_path):
     props.output_dir = str(tmp_path)
     with pytest.raises(RuntimeError, match="needs geometry"):
         blender.ops.appfusion.run_stage(stage="albedo")
+
+
+def test_cancel_and_finish_operators(empty_scene, blender, tmp_path):
+    from appfusion.appfusion_addon import runner
+    from appfusion.appfusion_addon.playback import FeedSource
+    from appfusion.core.session import Session
+    from test_interactive_support import SyntheticSource, fusing_stage, geometry_stage
+
+    sess = Session(FeedSource(SyntheticSource(40, fps=10.0), rate=1.0), workdir=tmp_path / "s",
+                   implementations={"geometry": geometry_stage, "reflectance": fusing_stage()})
+    live = runner.attach(empty_scene, sess)
+    try:
+        assert blender.ops.appfusion.stage_geometry() == {"FINISHED"}
+        runner.start_stage(empty_scene, "reflectance")
+        assert blender.ops.appfusion.cancel_stage() == {"FINISHED"}
+        assert empty_scene.appfusion.stage("reflectance").state == "CANCELLED"
+        runner.start_stage(empty_scene, "reflectance")
+        runner.tick(empty_scene)
+        assert blender.ops.appfusion.finish_capture() == {"FINISHED"}   # 4 s of recording cut short
+        while runner.tick(empty_scene):
+            pass
+        assert empty_scene.appfusion.stage("reflectance").state == "DONE"
+        assert live.session.results["reflectance"].n_frames < 10
+    finally:
+        runner.close(empty_scene)
