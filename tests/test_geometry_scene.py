@@ -202,3 +202,29 @@ def test_bunny_stands_on_the_board(meshes_dir):
     assert np.abs(v[:, :2]).max() < 0.1
     with pytest.raises(IndexError):
         f[len(f)]
+
+
+class SceneSource:
+    """A FrameSource over pre-rendered shots [(phase, t, {stream: image})] in time order."""
+
+    def __init__(self, meta_: dict, shots: list):
+        self.meta = meta_
+        self._frames = []
+        for phase, t, images in shots:
+            for stream, data in images.items():
+                self._frames.append((phase, t, stream, data))
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def frames(self, phase=None, streams=None, start=0):
+        from appfusion.core.frames import Frame
+
+        for i, (ph, t, s, data) in enumerate(self._frames):
+            if i >= start and (phase is None or ph == phase) and (streams is None or s in streams):
+                yield Frame(i, t, ph, s, data)
+
+
+def depth_mm(depth_m: np.ndarray) -> np.ndarray:
+    """Metres -> the depth-mm encoding (uint16, 0 = no reading)."""
+    return np.clip(np.rint(depth_m * 1000), 0, 65535).astype(np.uint16)

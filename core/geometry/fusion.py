@@ -35,7 +35,7 @@ class FusionParams:
     track_scale: int = 2               # track (and ray-cast) on depth subsampled by this
     outlier_m: float = 0.04            # correspondences farther apart are ignored
     huber_m: float = 0.01
-    max_cond: float = 1e6              # lost above this condition number of the 6x6 system
+    max_weak_dims: int = 1             # lost when more motions than this are unconstrained
     min_fitness: float = 0.25          # lost below this inlier fraction of valid pixels
     max_rmse_m: float = 0.02           # lost above this inlier residual
     max_step_m: float = 0.10           # lost if one frame moves farther than this ...
@@ -77,6 +77,7 @@ class KinectFusion:
             self.p.voxel_m, self.p.block_resolution, self.p.block_count, self.dev)
         self.T_world_cam = np.eye(4) if T_world_cam0 is None else np.asarray(T_world_cam0, np.float64).copy()
         self.n_integrated = 0
+        self._velocity = np.eye(4)     # last frame-to-frame motion, T_prev_cur
         self._blocks = None            # block coordinates touched so far (ray-cast domain)
         self._Kt = o3c.Tensor(self.K, o3c.float64)
 
@@ -118,10 +119,24 @@ class KinectFusion:
     # ------------------------------------------------------------ tracking
 
     def track(self, depth_m: np.ndarray, T_guess: np.ndarray | None = None) -> TrackResult:
-        """Align a depth frame (H, W) float32 metres to the model, starting from the last pose
-        (or ``T_guess``). Updates the current pose only when tracking succeeds."""
+        """Align a depth frame (H, W) float32 metres to the model, starting from ``T_guess``
+        or else from the last pose moved on by the last frame's motion (a hand-held sweep
+        is smooth), falling back to the last pose itself. Updates the pose only on success."""
         d = self._check_depth(depth_m)
-        T_prev = self.T_world_cam if T_guess is None else np.asarray(T_guess, np.float64)
+        if T_guess is not None:
+            res = self._track_from(d, np.asarray(T_guess, np.float64))
+        else:
+            res = self._track_from(d, self.T_world_cam @ self._velocity)
+            if not res.ok and not np.allclose(self._velocity, np.eye(4)):
+                res = self._track_from(d, self.T_world_cam)
+        if res.ok:
+            self._velocity = np.linalg.inv(self.T_world_cam) @ res.T_world_cam if T_guess is None else np.eye(4)
+            self.T_world_cam = res.T_world_cam.copy()
+        else:
+            self._velocity = np.eye(4)
+        return res
+
+    def _track_from(self, d: np.ndarray, T_prev: np.ndarray) -> TrackResult:
         if self.n_integrated == 0:
             return TrackResult(True, T_prev.copy(), 1.0, 0.0)
         s = self.p.track_scale
@@ -134,23 +149,21 @@ class KinectFusion:
         fit = icp_point_to_plane(d[::s, ::s], model_depth, Ks, np.eye(4), self.p.iterations,
                                  self.p.outlier_m, self.p.huber_m)
         T_rel, fitness, rmse = fit["T"], fit["fitness"], fit["rmse_m"]
-        if not np.isfinite(T_rel).all() or fit["cond"] > self.p.max_cond:
-            return TrackResult(False, self.T_world_cam.copy(), fitness, rmse,
-                               f"singular alignment (condition {fit['cond']:.1e}): too little "
-                               "structure or overlap in view")
         T_new = T_prev @ T_rel
         step_m = float(np.linalg.norm(T_rel[:3, 3]))
         step_deg = _rotation_deg(T_rel[:3, :3])
         reason = ""
         if fitness < self.p.min_fitness:
             reason = f"only {fitness:.0%} of the pixels fit the model"
+        elif not np.isfinite(T_rel).all() or fit["weak_dims"] > self.p.max_weak_dims:
+            reason = (f"singular alignment ({fit['weak_dims']} of 6 motions unconstrained): too little "
+                      "structure or overlap in view")
         elif rmse > self.p.max_rmse_m:
             reason = f"residual {rmse * 1000:.1f} mm is too large"
         elif step_m > self.p.max_step_m or step_deg > self.p.max_step_deg:
             reason = f"implausible jump of {step_m * 100:.1f} cm / {step_deg:.1f} deg in one frame"
         if reason:
             return TrackResult(False, self.T_world_cam.copy(), fitness, rmse, reason)
-        self.T_world_cam = T_new
         return TrackResult(True, T_new.copy(), fitness, rmse)
 
     # ------------------------------------------------------------ integration

@@ -25,13 +25,14 @@ def vertex_map(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([d * u[None, :], d * v[:, None], d], -1)
 
 
-def normal_map(vmap: np.ndarray, step: int = 2, max_jump_m: float = 0.03) -> np.ndarray:
+def normal_map(vmap: np.ndarray, step: int = 2, max_tan: float = 5.0) -> np.ndarray:
     """Unit normals (H, W, 3) float32 from central differences ``step`` pixels wide, facing the camera.
 
     A ray-cast TSDF is rippled at the voxel scale; differences over 2 pixels each side
     keep the normals within about a degree on a plane (1-pixel differences or the
     TSDF's own gradient are several degrees off, enough to hold a sliding camera back).
-    Pixels whose stencil meets a missing reading or a jump above ``max_jump_m`` get 0.
+    Pixels whose stencil meets a missing reading or a depth step steeper than ``max_tan``
+    times the stencil's lateral extent (an occluding edge, not a surface) get 0.
     """
     V = np.asarray(vmap, np.float32)
     k = int(step)
@@ -47,7 +48,7 @@ def normal_map(vmap: np.ndarray, step: int = 2, max_jump_m: float = 0.03) -> np.
     ok[k:-k] &= (z[2 * k:] > 0) & (z[:-2 * k] > 0)
     ok[:, :k] = ok[:, -k:] = False
     ok[:k] = ok[-k:] = False
-    ok &= (np.abs(dx[..., 2]) < max_jump_m) & (np.abs(dy[..., 2]) < max_jump_m)
+    ok &= (np.abs(dx[..., 2]) < max_tan * np.abs(dx[..., 0])) & (np.abs(dy[..., 2]) < max_tan * np.abs(dy[..., 1]))
     n = n / np.where(nn > 0, nn, 1)[..., None]
     n *= np.where((n * V).sum(-1) > 0, -1.0, 1.0)[..., None].astype(np.float32)
     return np.where(ok[..., None], n, 0).astype(np.float32)
@@ -107,7 +108,7 @@ def _icp_level(src, tgt_v, tgt_n, K, T0, n_iter: int, outlier_m, huber_m):
 
 def icp_point_to_plane(src_depth: np.ndarray, tgt_depth: np.ndarray, K: np.ndarray,
                        T_init: np.ndarray, iterations: tuple[int, ...],
-                       outlier_m: float = 0.04, huber_m: float = 0.01) -> dict:
+                       outlier_m: float = 0.04, huber_m: float = 0.01, weak_ratio: float = 2e-3) -> dict:
     """Align a depth frame to a predicted one, coarse to fine.
 
     src_depth, tgt_depth: (H, W) metres on the same grid with intrinsics K (3, 3).
@@ -115,7 +116,9 @@ def icp_point_to_plane(src_depth: np.ndarray, tgt_depth: np.ndarray, K: np.ndarr
     first (a level of k is the image subsampled by 2^k).
 
     Returns {"T" (4, 4) T_tgt_src, "fitness" (paired / valid source pixels, finest level),
-    "rmse_m", "cond" (condition number of the 6x6 system), "min_eig"}.
+    "rmse_m", "weak_dims" (how many motions the scene hardly constrains: eigenvalues of the
+    6x6 system, rotations scaled by the median depth, below ``weak_ratio`` of the largest;
+    a bare plane has 3), "cond"}.
     """
     import jax.numpy as jnp
 
@@ -135,7 +138,12 @@ def icp_point_to_plane(src_depth: np.ndarray, tgt_depth: np.ndarray, K: np.ndarr
             n_valid = max(1, int((sd > 0).sum()))
             out = (A, int(count), float(wsse), float(wsum), n_valid)
     A, count, wsse, wsum, n_valid = out
-    ev = np.linalg.eigvalsh(np.asarray(A, np.float64))
+    A = np.asarray(A, np.float64)
+    if not (np.isfinite(A).all() and np.isfinite(np.asarray(T)).all()) or count < 6:
+        return {"T": np.eye(4), "fitness": 0.0, "rmse_m": np.inf, "weak_dims": 6, "cond": np.inf}
+    L = float(np.median(src_depth[src_depth > 0]))
+    S = np.diag([1 / L] * 3 + [1.0] * 3)
+    ev = np.linalg.eigvalsh(S @ A @ S)
     return {"T": np.asarray(T, np.float64), "fitness": count / n_valid,
             "rmse_m": float(np.sqrt(wsse / max(wsum, 1e-12))),
-            "cond": float(ev[-1] / max(ev[0], 1e-30)), "min_eig": float(ev[0])}
+            "weak_dims": int((ev < weak_ratio * ev[-1]).sum()), "cond": float(ev[-1] / max(ev[0], 1e-30))}

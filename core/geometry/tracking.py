@@ -1,0 +1,161 @@
+"""Tracking a sweep of depth frames into one model, in the board frame (shared by the
+geometry and environment stages).
+
+The board frame comes from the circles in an IR or RGB frame taken with a depth frame:
+directly when the first frame shows them, else through the model when a later phase
+starts (``relocalise.py``), since each phase is its own sweep and the geometry phase
+may hold depth alone. Lost frames are retried from the markers when they are in view,
+else from the last good pose.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from itertools import groupby
+from typing import Generator
+
+import numpy as np
+
+from ..calib.depth import intrinsics
+from ..kinect.decode import demosaic_grbg
+from ..session import Progress
+from .depth_scale import depth_metres_checked
+from .fusion import FusionParams, KinectFusion
+from .markers import MarkerError, board_pose, detect_circles
+from .points import vertex_normals
+from .relocalise import relocalise_board
+
+
+@dataclass
+class TrackLog:
+    kf: KinectFusion
+    ids: list = field(default_factory=list)
+    times: list = field(default_factory=list)
+    poses: list = field(default_factory=list)      # T_world_depth of tracked frames
+    lost: list = field(default_factory=list)
+    T_board_W: np.ndarray | None = None            # the model's world frame in board coordinates
+    warnings: list = field(default_factory=list)
+
+    def T_board_depth(self) -> np.ndarray:
+        T = self.T_board_W if self.T_board_W is not None else np.eye(4)
+        return np.array([T @ p for p in self.poses]) if self.poses else np.zeros((0, 4, 4))
+
+
+def _marker_image(frames: list, meta: dict):
+    """(image, K, T_depth_img) of an IR or RGB frame in a same-instant group, or None."""
+    for fr in frames:
+        if fr.stream == "ir":
+            return fr.data, intrinsics(meta["ir"]), np.eye(4)
+    for fr in frames:
+        if fr.stream == "rgb":
+            img = demosaic_grbg(fr.data) if fr.data.ndim == 2 else fr.data
+            return img, intrinsics(meta["rgb"]), np.asarray(meta["rgb"]["T_depth_rgb"], np.float64)
+    return None
+
+
+def find_board(frames: list, depth_m: np.ndarray, meta: dict, hint: np.ndarray | None, where: str):
+    """T_board_depth (4, 4) from the circles in a group's IR/RGB image, or None."""
+    mi = _marker_image(frames, meta)
+    if mi is None or "markers" not in meta:
+        return None
+    img, K_img, T_depth_img = mi
+    circles = detect_circles(img)
+    if len(circles) < 4:
+        return None
+    hint_img = None if hint is None else hint @ T_depth_img
+    try:
+        bp = board_pose(np.array([c.center_px for c in circles]), K_img, depth_m, intrinsics(meta["depth"]),
+                        meta["markers"], T_depth_img=T_depth_img, T_board_cam_hint=hint_img, frame=where)
+    except MarkerError:
+        return None
+    return bp.T_board_cam @ np.linalg.inv(T_depth_img)
+
+
+def _points_cam(depth_m: np.ndarray, K: np.ndarray, step: int = 4) -> np.ndarray:
+    d = depth_m[::step, ::step]
+    v, u = np.nonzero(d > 0)
+    z = d[v, u]
+    return np.stack([(u * step - K[0, 2]) / K[0, 0] * z, (v * step - K[1, 2]) / K[1, 1] * z, z], 1)
+
+
+def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases: tuple[str, ...],
+                   params: FusionParams) -> Generator[Progress, None, TrackLog]:
+    """Track every depth frame of ``phases`` (integrating those of ``integrate_phases``),
+    yielding a Progress per frame; returns the TrackLog."""
+    meta = source.meta
+    K = intrinsics(meta["depth"])
+    shape = (int(meta["depth"]["height"]), int(meta["depth"]["width"]))
+    kf = KinectFusion(K, shape, params)
+    log = TrackLog(kf)
+    n_total = max(1, len(source)) if hasattr(source, "__len__") else None
+    ids, times, poses, lost = log.ids, log.times, log.poses, log.lost
+    T_board_W = None            # the board in the model's world frame, once known
+    prev_phase, lost_since = None, None
+    cam_sum, cam_n = np.zeros(3), 0
+
+    groups = groupby((f for f in source.frames(streams=("depth", "ir", "rgb")) if f.phase in phases),
+                     key=lambda f: (f.phase, f.t))
+    for (phase, t), grp in groups:
+        grp = list(grp)
+        dfr = next((f for f in grp if f.stream == "depth"), None)
+        if dfr is None:
+            continue
+        where = f"frame {dfr.i} ({phase})"
+        depth_m = depth_metres_checked(dfr.data, meta["depth"], where)
+        new_phase = phase != prev_phase and prev_phase is not None
+        need_board = T_board_W is None or new_phase or lost_since is not None
+        hint = None if T_board_W is None else T_board_W @ kf.T_world_cam
+        T_bd = find_board(grp, depth_m, meta, hint, where) if need_board else None
+
+        if kf.n_integrated == 0 and not ids:
+            # The first frame founds the model; the board frame is the world when it is seen.
+            if T_bd is not None:
+                kf.T_world_cam = T_bd.copy()
+                T_board_W = np.eye(4)
+            res = kf.track(depth_m)
+        elif new_phase or lost_since is not None:
+            guess = None
+            if T_bd is not None and T_board_W is None:
+                cam_up = cam_sum / max(cam_n, 1)
+                V, F = kf.extract_mesh()
+                rel = relocalise_board(_points_cam(depth_m, K) @ T_bd[:3, :3].T + T_bd[:3, 3],
+                                       V, vertex_normals(V, F), cam_up - V.mean(0))
+                if rel.fitness > 0.3:
+                    T_board_W = np.linalg.inv(rel.T_model_board)
+                    yield Progress(stage, 0.0, f"{where}: board located in the model "
+                                   f"(fit {rel.fitness:.0%}, {rel.rmse_m * 1000:.1f} mm)")
+            if T_bd is not None and T_board_W is not None:
+                guess = np.linalg.inv(T_board_W) @ T_bd
+            res = kf.track(depth_m, guess)
+        else:
+            res = kf.track(depth_m)
+            if res.ok and T_bd is not None and T_board_W is None:
+                T_board_W = T_bd @ np.linalg.inv(res.T_world_cam)
+
+        if res.ok:
+            if lost_since is not None:
+                log.warnings.append(f"tracking lost from frame {lost_since} to frame {dfr.i}, then recovered")
+                lost_since = None
+            if phase in integrate_phases:
+                kf.integrate(depth_m, res.T_world_cam)
+            ids.append(dfr.i)
+            times.append(dfr.t)
+            poses.append(res.T_world_cam)
+            cam_sum += res.T_world_cam[:3, 3]
+            cam_n += 1
+        else:
+            lost.append(dfr.i)
+            if lost_since is None:
+                lost_since = dfr.i
+                yield Progress(stage, 0.0, f"{where}: tracking lost ({res.reason}); "
+                               "move back to where tracking was good", warnings=[res.reason])
+        prev_phase = phase
+        T_now = (T_board_W if T_board_W is not None else np.eye(4)) @ kf.T_world_cam
+        frac = min(0.99, dfr.i / n_total) if n_total else 0.5
+        yield Progress(stage, frac, f"{where}: {'tracked' if res.ok else 'lost'}",
+                       preview={"n_tracked": len(ids), "n_lost": len(lost), "n_integrated": kf.n_integrated,
+                                "T_board_depth": T_now})
+    if lost_since is not None:
+        log.warnings.append(f"tracking lost from frame {lost_since} to the end")
+
+    log.T_board_W = T_board_W
+    return log

@@ -1,0 +1,89 @@
+"""KinectFusion: ICP known answers, lost-tracking detection, and 7-Scenes real-data tracking."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from appfusion.core.geometry.fusion import FusionParams, KinectFusion
+from appfusion.core.geometry.icp import icp_point_to_plane, normal_map, vertex_map
+from appfusion.core.geometry.markers import fit_rigid
+from conftest import shared_path
+from test_geometry_scene import K_DEPTH, Scene, bunny_vertices_faces, look_at, orbit, render_depth
+
+
+@pytest.fixture(scope="module")
+def scene():
+    v, f = bunny_vertices_faces(shared_path("data", "meshes"))
+    return Scene(meshes=[(v, f, (0.6, 0.6, 0.6))]).build()
+
+
+def test_normals_of_a_tilted_plane():
+    K = K_DEPTH
+    u, v = np.meshgrid(np.arange(64), np.arange(48))
+    # Plane z = 0.6 + 0.5 x: normal (0.5, 0, -1) / |.| toward the camera.
+    x = (u - 31.5) / 580
+    z = 0.6 / (1 - 0.5 * x)
+    n = normal_map(vertex_map(z.astype(np.float32), np.array([[580, 0, 31.5], [0, 580, 23.5], [0, 0, 1]])))
+    ok = np.abs(n).sum(-1) > 0
+    np.testing.assert_allclose(n[ok], np.tile(np.array([0.5, 0, -1]) / np.sqrt(1.25), (ok.sum(), 1)), atol=1e-3)
+    assert K.shape == (3, 3)
+
+
+def test_icp_recovers_a_known_motion(scene):
+    poses = orbit(300, 0.6, 40, target=(0, 0, 0.06))
+    d0, d1 = render_depth(scene, poses[0]), render_depth(scene, poses[2])
+    K2 = K_DEPTH.copy()
+    K2[:2] /= 2
+    r = icp_point_to_plane(d1[::2, ::2], d0[::2, ::2], K2, np.eye(4), (4, 4, 6))
+    err = np.linalg.norm((poses[0] @ r["T"])[:3, 3] - poses[2][:3, 3])
+    assert err < 0.0005 and r["fitness"] > 0.9 and r["weak_dims"] <= 1
+
+
+def test_tracking_an_orbit_and_detecting_loss(scene):
+    poses = orbit(300, 0.6, 40, target=(0, 0, 0.06))[:12]
+    rng = np.random.default_rng(0)
+    kf = KinectFusion(K_DEPTH, (480, 640), FusionParams(), poses[0])
+    for T in poses:
+        d = render_depth(scene, T, 0.002, rng)
+        res = kf.track(d)
+        assert res.ok, res.reason
+        kf.integrate(d)
+    assert np.linalg.norm(res.T_world_cam[:3, 3] - poses[-1][:3, 3]) < 0.006
+    # A view of bare board (no object) leaves sliding along the plane unconstrained.
+    bare = Scene().build()
+    T_flat = look_at([-0.17, -0.17, 0.25], [-0.17, -0.17, 0.0], up=(0, 1, 0))
+    lost = kf.track(render_depth(bare, T_flat), T_flat)
+    assert not lost.ok and "singular" in lost.reason
+    # A hand over the lens: a surface at 0.3 m where the model is 0.6 m away fits nothing.
+    res_far = kf.track(np.full((480, 640), 0.3, np.float32))
+    assert not res_far.ok and "of the pixels fit the model" in res_far.reason
+    np.testing.assert_allclose(kf.T_world_cam, res.T_world_cam)      # the pose was kept
+    # Recovery: from a pose given by the markers, it locks on again.
+    T_true = orbit(300, 0.6, 40, target=(0, 0, 0.06))[12]
+    guess = T_true.copy()
+    guess[:3, 3] += [0.004, -0.003, 0.002]
+    back = kf.track(render_depth(scene, T_true), guess)
+    assert back.ok and np.linalg.norm(back.T_world_cam[:3, 3] - T_true[:3, 3]) < 0.006
+
+
+def test_7scenes_tracks_all_150_frames(sevenscenes_dir):
+    """Real Kinect v1 data (room scale: 1 cm voxels, 4 m range). ATE after rigid alignment."""
+    K = np.loadtxt(sevenscenes_dir / "camera-intrinsics.txt")
+    p = FusionParams(voxel_m=0.01, depth_max_m=4.0, depth_min_m=0.3, block_count=40000,
+                     outlier_m=0.1, huber_m=0.02, max_rmse_m=0.05)
+    kf, est, gt = None, [], []
+    for i in range(150):
+        d = cv2.imread(str(sevenscenes_dir / f"frame-{i:06d}.depth.png"), cv2.IMREAD_UNCHANGED)
+        d = np.where(d < 65535, d, 0).astype(np.float32) / 1000
+        T = np.loadtxt(sevenscenes_dir / f"frame-{i:06d}.pose.txt")
+        kf = kf or KinectFusion(K, d.shape, p, T)
+        res = kf.track(d)
+        assert res.ok, f"frame {i}: {res.reason}"
+        kf.integrate(d)
+        est.append(res.T_world_cam[:3, 3])
+        gt.append(T[:3, 3])
+    est, gt = np.array(est), np.array(gt)
+    A = fit_rigid(est, gt)
+    ate = np.sqrt((np.linalg.norm(est @ A[:3, :3].T + A[:3, 3] - gt, axis=1) ** 2).mean())
+    assert ate < 0.03, ate
