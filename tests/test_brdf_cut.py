@@ -5,23 +5,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from appfusion.core.brdf import brdf_cut, hbsab, kmeans
+from appfusion.core.brdf import brdf_cut, hbsab, kmeans, synth
 from appfusion.core.brdf.fit import FitConfig
 from appfusion.core.brdf.fusion import fuse_frame
 from appfusion.core.brdf.refine import reassign
 from appfusion.core.brdf.stage import ReflectanceResult
-from appfusion.core.brdf.ward import ward_brdf
 
 RES = 32
 
 
 def _sphere(n, seed=0):
-    rng = np.random.default_rng(seed)
-    d = rng.normal(size=(n, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    d[:, 2] = np.abs(d[:, 2]) * 0.9 + 0.1  # upper cap, seen by an orbit from above
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    return (0.06 * d).astype(np.float32), d.astype(np.float32)
+    return synth.sphere_cap(n, seed=seed)
 
 
 def test_tree_structure():
@@ -86,51 +80,25 @@ def test_kmeans_masked_distance_and_blobs():
     assert conf.max(1).sum() == valid.sum() and len(set(conf.argmax(1))) == 3
 
 
-def _gain(rng, n):
-    return (rng.gamma(1.6, 2.8, n) + 3.4) / 57.7
-
-
 @lru_cache(maxsize=None)
 def _scanned(n_frames=60, n_points=4000):
     """A cap of a sphere, alpha 0.1 where x < 0 and 0.35 where x > 0, seen from an orbit;
-    IR counts from the architecture's sensor model. Returns (tree, leaf_sums, truth)."""
-    P, N = _sphere(n_points)
+    IR counts from the architecture's sensor model. Returns (tree, leaf_sums, truth, cfg)."""
+    P, N = synth.sphere_cap(n_points)
     truth = (P[:, 0] > 0).astype(int)
     alpha = np.where(truth == 1, 0.35, 0.1).astype(np.float32)
     cfg = brdf_cut.CutConfig(min_leaf=16, min_weight=100.0)
     tree = brdf_cut.build_tree(P, N, cfg)
-    rng = np.random.default_rng(5)
+    F = hbsab.local_frames(N)
     sums = jnp.asarray(hbsab.empty(tree.n_leaves, RES))
-    F = jnp.asarray(hbsab.local_frames(N))
-    e_off = np.array([0.075, 0.0, 0.0])
-    for f in range(n_frames):
-        az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(10, 85))
-        cam = 0.5 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        # The emitter 7.5 cm to the camera's side (its x axis, horizontal).
-        x_ax = np.array([-np.sin(az), np.cos(az), 0.0])
-        em = cam + e_off[0] * x_ax
-        wo = cam - P
-        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
-        wi = em - P
-        d_e = np.linalg.norm(wi, axis=1)
-        wi /= d_e[:, None]
-        seen = (N * wo).sum(1) > 0.1
-        ci = np.clip((N * wi).sum(1), 0, None)
-        # the local frame makes the BRDF independent of the point's orientation
-        loc = np.asarray(F)
-        wil, wol = np.einsum("nij,nj->ni", loc, wi), np.einsum("nij,nj->ni", loc, wo)
-        fr = np.asarray(ward_brdf(0.3, 0.15, jnp.asarray(alpha), jnp.asarray(wil), jnp.asarray(wol)))
-        x = _gain(rng, len(P)) * ci * np.pi * fr / d_e**2
-        counts = np.clip(np.rint(8 + 700 * x**0.9 + rng.normal(0, 1, len(P))), 0, 1023).astype(np.float32)
-        idx = np.flatnonzero(seen)
-        m = len(idx)
-        idx_p = np.zeros(len(P), np.int32)
-        cnt_p = np.zeros(len(P), np.float32)
-        idx_p[:m], cnt_p[:m] = idx, counts[idx]
-        sums = fuse_frame(sums, jnp.asarray(P), F, jnp.asarray(tree.leaf_of_point), jnp.asarray(idx_p),
-                          jnp.asarray(cnt_p), jnp.asarray(np.arange(len(P)) < m), jnp.asarray(cam, jnp.float32),
-                          jnp.asarray(em, jnp.float32), jnp.float32(8.0), jnp.float32(0.9),
-                          res=RES, min_cos=0.15, bistatic=True)
+    idx_p = np.zeros(len(P), np.int32)
+    cnt_p = np.zeros(len(P), np.float32)
+    for seen, counts, cam, em in synth.ir_frames(P, N, F, alpha, n_frames, seed=5):
+        m = len(seen)
+        idx_p[:m], cnt_p[:m] = seen, counts
+        sums = fuse_frame(sums, jnp.asarray(P), jnp.asarray(F), jnp.asarray(tree.leaf_of_point), jnp.asarray(idx_p),
+                          jnp.asarray(cnt_p), jnp.asarray(np.arange(len(P)) < m), jnp.asarray(cam), jnp.asarray(em),
+                          jnp.float32(synth.BG), jnp.float32(synth.GAMMA), res=RES, min_cos=0.15, bistatic=True)
     return tree, np.asarray(sums), truth, cfg
 
 

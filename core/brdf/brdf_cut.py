@@ -18,6 +18,7 @@ same L2 distance. Each cluster's pooled buffer is fitted for alpha (:mod:`.fit`)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -42,10 +43,12 @@ class CutConfig:
     each node's own diffuse level before pooling a cluster's buffers (diffuse albedo varies
     within a cluster, and an uneven pedestal reads as a broader lobe); unreliable: how
     unreliable cut nodes are labelled, "buffer" (the paper: nearest centre by L2 between
-    HBSABs) or "nearest" (each of their leaves takes the label of the nearest leaf of a
-    reliable node: a large unreliable node, never seen near its highlight, can straddle
-    materials); pool: which nodes' buffers a cluster's fit pools, "all" or "reliable"
-    (unreliable nodes add little highlight and may be mislabelled); restarts, iters:
+    HBSABs) or "nearest" (each of their leaves takes the inverse-distance weighted
+    majority label of its ``vote`` nearest leaves of reliable nodes: a large unreliable
+    node, never seen near its highlight, can straddle materials); pool: which nodes' buffers a cluster's fit pools, "all" or "reliable"
+    (unreliable nodes add little highlight and may be mislabelled; with fit features also
+    reliable nodes farther than pool_tol from their centre, which straddle materials);
+    restarts, iters:
     k-means seeds and Lloyd iterations of a fresh clustering; seed: its PRNG seed.
     """
 
@@ -53,7 +56,7 @@ class CutConfig:
     normal_weight: float = 1.0
     w_entry: float = 2.0
     min_weight: float = 200.0
-    min_coverage: float = 0.5
+    min_coverage: float = 0.4
     broad_alpha: float = 0.3
     highlight_level: float = 0.1
     features: str = "fit"
@@ -61,6 +64,8 @@ class CutConfig:
     pool_diffuse: bool = True
     unreliable: str = "nearest"
     pool: str = "reliable"
+    pool_tol: float = 0.2
+    vote: int = 12
     restarts: int = 4
     iters: int = 25
     seed: int = 0
@@ -237,6 +242,16 @@ class Clusters:
     messages: list[str] = field(default_factory=list)
 
 
+@partial(jax.jit, static_argnames=("n",))
+def _segment_sums(x: jnp.ndarray, seg: jnp.ndarray, n: int) -> jnp.ndarray:
+    return jax.ops.segment_sum(x, seg, num_segments=n, indices_are_sorted=True)
+
+
+def segment_sums(leaf_sums, seg: np.ndarray, n: int) -> np.ndarray:
+    """Sums (n, E, NCH) of leaf buffers (L, E, NCH) over sorted segment ids seg (L,)."""
+    return np.asarray(_segment_sums(jnp.asarray(leaf_sums), jnp.asarray(seg), n))
+
+
 def _pad(n: int) -> int:
     return max(8, 1 << int(np.ceil(np.log2(max(n, 1)))))
 
@@ -247,7 +262,7 @@ NODE_CHUNK = 32
 def node_fits(sums: np.ndarray, fit_cfg: FitConfig) -> dict[str, np.ndarray]:
     """Each buffer's own quick Ward fit (2x2 subsamples, fewer iterations), in fixed chunks so
     that a growing cut never recompiles. sums (n, E, NCH) -> arrays (n,)."""
-    cfg = FitConfig(**{**fit_cfg.__dict__, "subsamples": 2, "iters": 15, "min_entries": 8})
+    cfg = FitConfig(**{**fit_cfg.__dict__, "subsamples": 2, "iters": 15, "grid": 24, "min_entries": 8})
     n = len(sums)
     out: dict[str, list] = {}
     for s0 in range(0, n, NODE_CHUNK):
@@ -358,7 +373,8 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     reliable, _ = reliability(tree, leaf_sums, cfg)
     cut = cut_nodes(tree, reliable)
     n_cut = len(cut)
-    cut_sums = np.add.reduceat(leaf_sums, tree.leaf_lo[cut], axis=0)
+    span = tree.leaf_hi[cut] - tree.leaf_lo[cut]
+    cut_sums = segment_sums(leaf_sums, np.repeat(np.arange(n_cut, dtype=np.int32), span), _pad(n_cut))[:n_cut]
     nf = node_fits(cut_sums, fit_cfg)
     diffuse = node_diffuse(cut_sums, nf, cfg, fit_cfg)
     x, wx = spec_buffers(cut_sums, diffuse, cfg, fit_cfg)
@@ -398,6 +414,10 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
                                         jax.random.PRNGKey(cfg.seed), k=k, restarts=cfg.restarts, iters=cfg.iters)
         c, m = np.asarray(c), np.asarray(m)
         lab[rel] = np.asarray(lab_r)[:n_cut][rel]
+        if cfg.features == "fit":
+            # Reliable nodes far from their centre straddle materials: keep them out of the pool.
+            off = np.sqrt(((feat - c[lab]) ** 2).sum(1))
+            typical = rel & (off <= cfg.pool_tol)
         # Unreliable nodes: L2 between their diffuse-free HBSAB and each centre's, the
         # centre's HBSAB being its Ward lobe when the features are fits.
         cb, cm = (centre_lobes(c[:, 0], c[:, 1] / cfg.rho_weight, res), np.ones((k, res * res), np.float32)) \
@@ -406,7 +426,6 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
         lab_u, dist = np.asarray(lab_u), np.asarray(dist)
         lab[~rel] = lab_u[~rel]
 
-    span = tree.leaf_hi[cut] - tree.leaf_lo[cut]
     leaf_label = np.repeat(lab, span).astype(np.int32)
     leaf_rel = np.repeat(rel, span)
     if n_rel > 0:
@@ -419,15 +438,23 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
             dst = np.flatnonzero(lost)
             for s0 in range(0, len(dst), 4096):
                 d = dst[s0:s0 + 4096]
-                near = np.argmin(((lc[d, None, :] - lc[None, src, :]) ** 2).sum(-1), 1)
-                leaf_label[d] = leaf_label[src[near]]
+                dist2 = ((lc[d, None, :] - lc[None, src, :]) ** 2).sum(-1)
+                kn = min(cfg.vote, len(src))
+                near = np.argpartition(dist2, kn - 1, 1)[:, :kn]
+                votes = np.zeros((len(d), k))
+                np.add.at(votes, (np.repeat(np.arange(len(d)), kn), leaf_label[src[near]].ravel()),
+                          1.0 / (np.sqrt(np.take_along_axis(dist2, near, 1)).ravel() + 1e-4))
+                leaf_label[d] = votes.argmax(1)
     leaf_diffuse = np.repeat(diffuse, span).astype(np.float32) if cfg.pool_diffuse else None
     if prev is not None and n_rel > 0:
         perm = _match(prev.leaf_label, leaf_label, k, np.diff(tree.leaf_start).astype(np.float64))
         inv = np.argsort(perm)
         leaf_label = perm[leaf_label].astype(np.int32)
         c, m = c[inv], m[inv]
-    leaf_pool = (leaf_rel if cfg.pool == "reliable" and n_rel > 0 else np.ones(len(leaf_label), bool))
+    if cfg.pool == "reliable" and n_rel > 0:
+        leaf_pool = np.repeat(typical if cfg.features == "fit" else rel, span)
+    else:
+        leaf_pool = np.ones(len(leaf_label), bool)
     leaf_pool = leaf_pool.astype(np.float32)
     r = fit_clusters(leaf_sums, pool_weights(leaf_label, leaf_pool, k), fit_cfg, leaf_diffuse)
     ok = r["ok"].astype(bool) & (n_rel > 0)

@@ -27,7 +27,6 @@ from .ward import ward_lobe_h, ward_specular_and_jacobian
 
 ALPHA_MIN, ALPHA_MAX = 0.005, 2.0
 PEAK_CAP = 50.0  # the fitted lobe's peak may exceed the samples' range at most this many times
-_ALPHA_GRID = np.geomspace(0.01, 1.5, 64).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -38,7 +37,7 @@ class FitConfig:
     the model of an entry is the lobe averaged over a subsamples^2 grid spanning one entry
     (around the centroid), since its samples spread over the entry (1 = a point model); sat_tol:
     entries where saturated samples hold more than this share of the weight are dropped
-    (their average is biased low); min_entries:
+    (their average is biased low); grid: alphas (0.01 .. 1.5) tried for the start; min_entries:
     fewer samples than this and the fit is not run; iters: LM iterations."""
 
     w_min: float = 1.0
@@ -50,6 +49,7 @@ class FitConfig:
     sat_tol: float = 0.1
     min_entries: int = 12
     iters: int = 40
+    grid: int = 64
 
     def __post_init__(self):
         if self.diffuse not in ("min", "percentile", "fit"):
@@ -115,21 +115,22 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
 
     # Start from the best of a grid in alpha, rho_s (and a free diffuse) in closed form:
     # they enter linearly.
-    f_grid = ward_lobe_h(jnp.asarray(_ALPHA_GRID)[:, None, None], cos_h, cos_io).mean(-1) * q
+    alpha_grid = jnp.asarray(np.geomspace(0.01, 1.5, cfg.grid), jnp.float32)
+    f_grid = ward_lobe_h(alpha_grid[:, None, None], cos_h, cos_io).mean(-1) * q
     vm = jnp.where(mask, v, 0.0)
     sff, sf = jnp.sum(w * f_grid * f_grid, -1), jnp.sum(w * f_grid, -1)
     svf, sv, s1 = jnp.sum(w * vm * f_grid, -1), jnp.sum(w * vm), jnp.maximum(jnp.sum(w), 1e-30)
     if free:
         det = sff * s1 - sf * sf
         rho_g = jnp.where(det > 0, (svf * s1 - sf * sv) / jnp.where(det > 0, det, 1.0), 0.0)
-        rho_g = jnp.clip(rho_g, 0.0, rho_cap(jnp.asarray(_ALPHA_GRID)))
+        rho_g = jnp.clip(rho_g, 0.0, rho_cap(alpha_grid))
         d_g = (sv - rho_g * sf) / s1
     else:
-        rho_g = jnp.clip((svf - d0 * sf) / jnp.maximum(sff, 1e-30), 0.0, rho_cap(jnp.asarray(_ALPHA_GRID)))
+        rho_g = jnp.clip((svf - d0 * sf) / jnp.maximum(sff, 1e-30), 0.0, rho_cap(alpha_grid))
         d_g = jnp.full_like(rho_g, d0)
     c_grid = jnp.sum(w * (vm - d_g[:, None] - rho_g[:, None] * f_grid) ** 2 * mask, -1)
     k0 = jnp.argmin(c_grid)
-    p0 = jnp.stack([jnp.asarray(_ALPHA_GRID)[k0], rho_g[k0], d_g[k0]])
+    p0 = jnp.stack([alpha_grid[k0], rho_g[k0], d_g[k0]])
     fixed = jnp.diag(jnp.array([0.0, 0.0, 0.0 if free else 1.0]))
 
     def normal_eq(p):

@@ -190,6 +190,8 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                                res=opt.res, min_cos=opt.min_cos, bistatic=opt.bistatic, saturation=SATURATED)
         n_frames += 1
         frac = min(0.99, n_frames / expected)
+        if n_frames % opt.checkpoint_every == 0:  # before yielding: a cancel keeps it
+            checkpoint()
         if n_frames % opt.refresh_every == 0:
             clusters = snapshot(restart=clusters is None or clusters.k < ctx.settings.n_clusters)
             yield Progress(STAGE, frac, _summary(clusters, n_frames),
@@ -197,8 +199,6 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                            warnings=list(clusters.messages))
         else:
             yield Progress(STAGE, frac, f"fused IR frame {ir_fr.i} ({m} points seen)")
-        if n_frames % opt.checkpoint_every == 0:
-            checkpoint()
 
     if n_frames == 0:
         msg = "the reflectance phase has no tracked depth+IR pairs: nothing to fuse"

@@ -1,0 +1,139 @@
+"""The reflectance and calibrate stages on a small synthetic recording (no simulator)."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from appfusion.core.brdf import synth
+from appfusion.core.brdf.stage import ReflectanceResult, run_reflectance
+from appfusion.core.calib.stage import run_calibrate
+from appfusion.core.frames import Frame
+from appfusion.core.session import Settings, StageContext
+
+K_D = [[580.0, 0, 319.5], [0, 580.0, 239.5], [0, 0, 1]]
+K_IR = [[580.0, 0, 319.5], [0, 580.0, 243.5], [0, 0, 1]]
+R_M = 0.06
+
+
+def _look_at(eye):
+    z = -eye / np.linalg.norm(eye)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], 1)
+    T[:3, 3] = eye
+    return T
+
+
+class SphereSource:
+    """Depth + IR frames of a Ward sphere at the origin (alpha 0.15), analytic ray casting."""
+
+    def __init__(self, n_pairs=12, phases=("geometry", "reflectance")):
+        self.meta = {"depth": {"encoding": "depth-mm", "K": K_D, "width": 640, "height": 480},
+                     "ir": {"K": K_IR, "width": 640, "height": 488}, "emitter": {"position_in_depth_m": [0.075, 0, 0]},
+                     "phases": [{"name": p} for p in phases]}
+        rng = np.random.default_rng(0)
+        self.poses = []
+        for k in range(n_pairs):
+            az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(20, 80))
+            eye = 0.45 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            self.poses.append(_look_at(eye))
+
+    def _cast(self, T, K, h, w):
+        v, u = np.mgrid[0:h, 0:w]
+        d_cam = np.stack([(u - K[0][2]) / K[0][0], (v - K[1][2]) / K[1][1], np.ones((h, w))], -1)
+        d = d_cam @ T[:3, :3].T
+        o = T[:3, 3]
+        b = d @ o
+        a = (d * d).sum(-1)
+        disc = b * b - a * (o @ o - R_M**2)
+        t = (-b - np.sqrt(np.maximum(disc, 0))) / a
+        return disc > 0, o + t[..., None] * d, t  # t is the depth (d_cam z = 1)
+
+    def frames(self, phase=None, streams=None, start=0):
+        if phase not in (None, "reflectance"):
+            return
+        for k, T in enumerate(self.poses):
+            rng = np.random.default_rng([1, k])  # per frame, so a resumed read sees the same frames
+            i = 2 * k
+            if i < start:
+                continue
+            hit, _, t = self._cast(T, K_D, 480, 640)
+            depth = np.where(hit, np.rint(t * 1000), 0).astype(np.uint16)
+            hit_i, p, _ = self._cast(T, K_IR, 488, 640)
+            n = p / R_M
+            e = T[:3, :3] @ np.array([0.075, 0, 0]) + T[:3, 3]
+            wi, wo = e - p, T[:3, 3] - p
+            d_e = np.linalg.norm(wi, axis=-1)
+            wi, wo = wi / d_e[..., None], wo / np.linalg.norm(wo, axis=-1, keepdims=True)
+            h = wi + wo
+            h /= np.linalg.norm(h, axis=-1, keepdims=True)
+            ci, co, ch = (n * wi).sum(-1), (n * wo).sum(-1), (n * h).sum(-1)
+            ok = hit_i & (ci > 0) & (co > 0)
+            tan2 = (1 - ch**2) / np.maximum(ch**2, 1e-9)
+            a = 0.15
+            fr = 0.3 / np.pi + 0.1 * np.exp(-tan2 / a**2) / (4 * np.pi * a * a * np.sqrt(np.maximum(ci * co, 1e-9)))
+            g = (rng.gamma(1.6, 2.8, ci.shape) + 3.4) / 57.7
+            x = np.where(ok, g * np.clip(ci, 0, None) * np.pi * fr / d_e**2, 0.0)
+            ir = np.clip(np.rint(8 + 700 * x**0.9 + rng.normal(0, 1, x.shape)), 0, 1023).astype(np.uint16)
+            tt = float(k)
+            if streams is None or "depth" in streams:
+                yield Frame(i, tt, "reflectance", "depth", depth)
+            if streams is None or "ir" in streams:
+                yield Frame(i + 1, tt, "reflectance", "ir", ir)
+
+
+def _geometry(src, n=3000):
+    P, N = synth.sphere_cap(n, R_M)
+    return SimpleNamespace(points_board=P, normals_board=N, frame_ids=np.arange(len(src.poses)) * 2,
+                           frame_times=np.arange(len(src.poses), dtype=np.float64),
+                           T_board_depth=np.stack(src.poses))
+
+
+def _run(gen):
+    progress = []
+    try:
+        while True:
+            progress.append(next(gen))
+    except StopIteration as stop:
+        return stop.value, progress
+
+
+OPTS = {"reflectance": {"min_leaf": 16, "min_weight": 50.0, "refresh_every": 4, "checkpoint_every": 4}}
+
+
+def test_reflectance_stage_fits_alpha_and_resumes(tmp_path):
+    src = SphereSource()
+    geo = _geometry(src)
+    ctx = StageContext("reflectance", src, Settings(n_points=3000, n_clusters=1, options=OPTS), {"geometry": geo},
+                       workdir=tmp_path)
+    res, prog = _run(run_reflectance(ctx))
+    assert isinstance(res, ReflectanceResult) and res.n_frames == 12
+    assert "labels" in prog[3].preview and len(prog[3].preview["labels"]) == 3000
+    assert bool(res.fit_ok[0]) and abs(float(res.alpha[0]) - 0.15) / 0.15 < 0.1, res.alpha
+    assert any("no IR calibration" in w for w in ctx.warnings)
+    assert np.isfinite(res.leaf_sums).all()
+    # Resume from the checkpoint after 8 frames: the same buffers at the end.
+    ctx2 = StageContext("reflectance", src, ctx.settings, {"geometry": geo})
+    gen = run_reflectance(ctx2)
+    for _ in range(8):
+        next(gen)
+    ck = dict(ctx2.checkpoint)
+    assert ck["next_frame"] == 16 and ck["n_frames"] == 8
+    ctx3 = StageContext("reflectance", src, ctx.settings, {"geometry": geo}, checkpoint=ck)
+    res3, _ = _run(run_reflectance(ctx3))
+    assert res3.n_frames == 12
+    np.testing.assert_allclose(res3.leaf_sums, res.leaf_sums, rtol=1e-4, atol=1e-3)
+
+
+def test_stages_without_their_phase_warn_and_return_none():
+    src = SphereSource(n_pairs=1, phases=("geometry",))
+    ctx = StageContext("reflectance", src, Settings(), {"geometry": _geometry(src, 1000)})
+    res, prog = _run(run_reflectance(ctx))
+    assert res is None and "no reflectance phase" in prog[-1].message and ctx.warnings
+    ctx = StageContext("calibrate", src, Settings(), {})
+    res, prog = _run(run_calibrate(ctx))
+    assert res is None and "no calibrate phase" in prog[-1].message
+    with pytest.raises(ValueError, match="geometry"):
+        next(run_reflectance(StageContext("reflectance", src, Settings(), {})))
