@@ -7,7 +7,6 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-import pytest
 from hypothesis import given, strategies as st
 
 from appfusion.benchmarks.fuzz_long import fuzz_settings, tried
@@ -54,8 +53,6 @@ def test_fuzz_exr_truncated_and_flipped(kind, data):
     read_bytes_as_exr(bytes(b))
 
 
-@pytest.mark.xfail(strict=False, reason="core/exr.py read_exr lets OpenEXR's ValueError through without "
-                                        "the path (it only wraps RuntimeError/OSError); reported to the lead")
 def test_exr_error_names_the_file():
     e = read_bytes_as_exr(valid_exr("rgb")[:-10])   # cut inside the pixel data
     assert isinstance(e, ValueError) and "fuzz.exr" in str(e)
