@@ -1,0 +1,80 @@
+"""The geometry stage end to end on the ray-cast scene, and its bad-input reports."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from appfusion.core.geometry.depth_scale import depth_metres_checked
+from appfusion.core.session import Session, Settings
+from conftest import shared_path
+from test_geometry_scene import (Scene, SceneSource, bunny_vertices_faces, depth_mm, meta, orbit, render_depth,
+                                 render_ir)
+
+
+def _session(offset=(0.0, 0.0), with_ir=True, n=16):
+    v, f = bunny_vertices_faces(shared_path("data", "meshes"))
+    v = v + [offset[0], offset[1], 0]
+    sc = Scene(meshes=[(v, f, (0.6, 0.6, 0.6))]).build()
+    poses = orbit(300, 0.6, 40, target=(0, 0, 0.06))[:n]
+    rng = np.random.default_rng(0)
+    shots = []
+    for k, T in enumerate(poses):
+        imgs = {"depth": depth_mm(render_depth(sc, T, 0.002, rng))}
+        if with_ir and k == 0:
+            imgs["ir"] = render_ir(sc, T)
+        shots.append(("geometry", k / 30, imgs))
+    src = SceneSource(meta(), shots)
+    s = Session(src, Settings(n_points=5000, options={"geometry": {"voxel_m": 0.004}}))
+    list(s.run_stage("geometry"))
+    return s, poses, v
+
+
+def test_stage_fuses_in_the_board_frame():
+    s, poses, v = _session()
+    r = s.results["geometry"]
+    assert r.board_found and len(r.lost_frame_ids) == 0 and len(r.frame_ids) == len(poses)
+    err = np.linalg.norm(r.T_board_depth[:, :3, 3] - poses[:, :3, 3], axis=1)
+    assert err.max() < 0.01, err
+    assert r.points_board.shape == (5000, 3) and r.normals_board.dtype == np.float32
+    # Everything lies in the box, above the board, and on the bunny.
+    assert (np.abs(r.points_board[:, :2]) <= 0.125).all() and (r.points_board[:, 2] > 0.004).all()
+    import open3d as o3d
+    import open3d.core as o3c
+    _, f = bunny_vertices_faces(shared_path("data", "meshes"))
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(v.astype(np.float32), f.astype(np.uint32))
+    d = rc.compute_distance(o3c.Tensor(r.points_board)).numpy()
+    assert np.median(d) < 0.002, np.median(d)
+
+
+def test_no_markers_keeps_camera_frame_geometry_with_a_warning():
+    s, poses, _ = _session(with_ir=False, n=4)
+    r = s.results["geometry"]
+    assert not r.board_found
+    assert any("no markers found" in w for w in s.warnings["geometry"])
+    np.testing.assert_allclose(r.T_board_depth[0], np.eye(4), atol=1e-9)
+
+
+def test_object_outside_the_box_is_reported():
+    s, _, _ = _session(offset=(0.0, 0.12), n=4)
+    assert any("outside the box" in w for w in s.warnings["geometry"])
+
+
+def test_7scenes_millimetres_read_as_disparity_are_explained(sevenscenes_dir):
+    raw = cv2.imread(str(sevenscenes_dir / "frame-000000.depth.png"), cv2.IMREAD_UNCHANGED)
+    disp = {"encoding": "kinect-disparity-11",
+            "disparity_to_depth": {"model": "inverse-linear", "a": -0.0030711016, "b": 3.3309495161}}
+    with pytest.raises(ValueError, match="frame 0: raw depth reaches .* look like millimetres"):
+        depth_metres_checked(raw, disp, "frame 0")
+    d = depth_metres_checked(raw, {"encoding": "depth-mm"}, "frame 0")
+    assert 0.5 < np.median(d[d > 0]) < 4
+
+
+def test_disparity_declared_as_millimetres_and_wrong_scale():
+    raw = np.full((48, 64), 700, np.uint16)
+    raw[:10] = 2047
+    with pytest.raises(ValueError, match="raw disparity declared as depth.encoding 'depth-mm'"):
+        depth_metres_checked(raw, {"encoding": "depth-mm"}, "frame 3")
+    with pytest.raises(ValueError, match="median depth 0.070 m is outside"):
+        depth_metres_checked(np.full((48, 64), 70, np.uint16), {"encoding": "depth-mm"}, "frame 4")
