@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import RecordingError
 from .writer import RecordingWriter, default_meta
 
 NAME_RE = re.compile(r"^([dra])-(\d+(?:\.\d+)?)-(\d+)\.(pgm|ppm|dump)$")
@@ -34,6 +35,8 @@ def read_pnm(p: Path, magic: bytes) -> tuple[int, int, int, memoryview]:
     if not m or m.group(1) != magic:
         raise ValueError(f"{p}: not a binary {magic.decode()} file")
     w, h, maxval = (int(g) for g in m.groups()[1:])
+    if not (w and h and maxval):
+        raise ValueError(f"{p}: header says {w}x{h} pixels with maxval {maxval}")
     body = memoryview(data)[m.end():]
     need = w * h * (3 if magic == b"P6" else 1) * (2 if maxval > 255 else 1)
     if len(body) < need:
@@ -128,10 +131,14 @@ def import_fakenect(src: str | Path, out: str | Path, overwrite: bool = False, p
             if accel is not None:
                 extra["accel_m_s2"] = accel
             if kind == "d":
-                wr.write_frame("depth", phase, t, read_depth_pgm(p), **extra)
+                stream, img = "depth", read_depth_pgm(p)
             else:
                 w, h, maxval, body = read_pnm(p, b"P6")
                 if maxval != 255:
                     raise ValueError(f"{p}: expected an 8-bit PPM, maxval is {maxval}")
-                wr.write_frame("rgb", phase, t, np.frombuffer(body, np.uint8).reshape(h, w, 3), **extra)
+                stream, img = "rgb", np.frombuffer(body, np.uint8).reshape(h, w, 3)
+            try:
+                wr.write_frame(stream, phase, t, img, **extra)
+            except RecordingError as e:   # name the source file, not the frame being written
+                raise ValueError(f"{p}: {e.message}") from e
     return out
