@@ -18,7 +18,7 @@ same L2 distance. Each cluster's pooled buffer is fitted for alpha (:mod:`.fit`)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import partial
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -168,6 +168,7 @@ def build_tree(points: np.ndarray, normals: np.ndarray, cfg: CutConfig = CutConf
 
 # ---------------------------------------------------------------- reliability and the cut
 
+@lru_cache(maxsize=8)
 def highlight_region(res: int, broad_alpha: float, level: float) -> np.ndarray:
     """Weights (E,) of the synthetic broad highlight over the entries (0 outside its region)."""
     c = hbsab.square_to_hemi(jnp.asarray(hbsab.entry_centres(res)))[:, 2]
@@ -283,12 +284,21 @@ def spec_buffers(sums: np.ndarray, diffuse: np.ndarray, cfg: CutConfig, fit_cfg:
     return np.asarray(x), np.asarray(jnp.where(mask, a["w"], 0.0))
 
 
+@partial(jax.jit, static_argnames=("w_entry", "sat_tol", "percentile"))
+def _percentile_diffuse(sums: jnp.ndarray, w_entry: float, sat_tol: float, percentile: float) -> jnp.ndarray:
+    a = hbsab.averages(sums)
+    mask = (a["w"] > w_entry) & (a["sat"] <= sat_tol)
+    pcfg = FitConfig(diffuse="percentile", percentile=percentile)
+    return jax.vmap(lambda v, m: diffuse_level(v, m, pcfg))(a["v"], mask)
+
+
 def node_diffuse(sums: np.ndarray, nf: dict[str, np.ndarray], cfg: CutConfig, fit_cfg: FitConfig) -> np.ndarray:
     """Each node's diffuse level (n,): its fit's where that holds, else the robust percentile."""
-    a = hbsab.averages(jnp.asarray(sums))
-    mask = (a["w"] > cfg.w_entry) & (a["sat"] <= fit_cfg.sat_tol)
-    pcfg = FitConfig(diffuse="percentile", percentile=fit_cfg.percentile)
-    pct = np.asarray(jax.vmap(lambda v, m: diffuse_level(v, m, pcfg))(a["v"], mask))
+    n = len(sums)
+    pad = np.zeros((_pad(n),) + sums.shape[1:], np.float32)
+    pad[:n] = sums
+    pct = np.asarray(_percentile_diffuse(jnp.asarray(pad), float(cfg.w_entry), float(fit_cfg.sat_tol),
+                                         float(fit_cfg.percentile)))[:n]
     return np.where(nf["ok"].astype(bool), nf["diffuse"], pct).astype(np.float32)
 
 
@@ -375,7 +385,15 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     n_cut = len(cut)
     span = tree.leaf_hi[cut] - tree.leaf_lo[cut]
     cut_sums = segment_sums(leaf_sums, np.repeat(np.arange(n_cut, dtype=np.int32), span), _pad(n_cut))[:n_cut]
-    nf = node_fits(cut_sums, fit_cfg)
+    # Quick fits only where they can hold: the reliable nodes (others keep ok = False and
+    # take the percentile diffuse level).
+    rel0 = np.flatnonzero(reliable[cut])
+    nf = {"alpha": np.zeros(n_cut, np.float32), "rho_s": np.zeros(n_cut, np.float32),
+          "diffuse": np.zeros(n_cut, np.float32), "ok": np.zeros(n_cut, bool)}
+    if len(rel0):
+        part = node_fits(cut_sums[rel0], fit_cfg)
+        for key in nf:
+            nf[key][rel0] = part[key]
     diffuse = node_diffuse(cut_sums, nf, cfg, fit_cfg)
     x, wx = spec_buffers(cut_sums, diffuse, cfg, fit_cfg)
     rel = reliable[cut] & (nf["ok"].astype(bool) if cfg.features == "fit" else True)
