@@ -87,18 +87,28 @@ class Settings:
     options: dict = field(default_factory=dict)
 
     def validate(self) -> "Settings":
-        if not 1_000 <= int(self.n_points) <= 2_000_000:
-            raise ValueError(f"n_points={self.n_points}: must be between 1000 and 2000000")
-        if not 1 <= int(self.n_clusters) <= 16:
-            raise ValueError(f"n_clusters={self.n_clusters}: must be between 1 and 16")
+        """Check every field; errors name the parameter and its allowed values."""
+        _check_int("n_points", self.n_points, 1_000, 2_000_000)
+        _check_int("n_clusters", self.n_clusters, 1, 16)
+        _check_int("seed", self.seed, 0, 2**31 - 1)
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"integrator={self.integrator!r}: must be one of {', '.join(INTEGRATORS)}")
-        if int(self.texture_size) not in (256, 512, 1024, 2048, 4096):
-            raise ValueError(f"texture_size={self.texture_size}: must be 256, 512, 1024, 2048 or 4096")
+        if not isinstance(self.texture_size, (int, np.integer)) or isinstance(self.texture_size, bool) \
+                or int(self.texture_size) not in (256, 512, 1024, 2048, 4096):
+            raise ValueError(f"texture_size={self.texture_size!r}: must be 256, 512, 1024, 2048 or 4096")
+        if not isinstance(self.options, dict):
+            raise ValueError(f"options={self.options!r}: must be a dict of per-stage dicts")
         return self
 
     def option(self, stage: str, key: str, default: Any) -> Any:
         return self.options.get(stage, {}).get(key, default)
+
+
+def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
+        raise ValueError(f"{name}={value!r}: must be a whole number between {lo} and {hi}")
+    if not lo <= int(value) <= hi:
+        raise ValueError(f"{name}={value}: must be between {lo} and {hi}")
 
 
 @dataclass
@@ -126,25 +136,35 @@ class StageContext:
 # ---------------------------------------------------------------- persistence
 
 def save_arrays(stem: Path, data: dict) -> None:
-    """Write a dict of arrays and JSON values as ``stem.npz`` + ``stem.json``, atomically."""
+    """Write a dict of arrays and JSON values as one file, ``stem.npz``, atomically.
+
+    The JSON values travel inside the npz (as ``__json__``), so arrays and scalars such
+    as ``next_frame`` are replaced together: a crash leaves the old state or the new one,
+    never a mix.
+    """
     stem.parent.mkdir(parents=True, exist_ok=True)
     arrays = {k: v for k, v in data.items() if isinstance(v, np.ndarray)}
     plain = {k: v for k, v in data.items() if not isinstance(v, np.ndarray)}
-    tmp_npz = stem.with_name(stem.name + ".tmp.npz")
-    np.savez(tmp_npz, **arrays)
-    tmp_json = stem.with_name(stem.name + ".tmp.json")
-    tmp_json.write_text(json.dumps(plain, default=_json_default))
-    os.replace(tmp_npz, stem.with_name(stem.name + ".npz"))
-    os.replace(tmp_json, stem.with_name(stem.name + ".json"))
+    if "__json__" in arrays:
+        raise ValueError("'__json__' is reserved in session state")
+    tmp = stem.with_name(stem.name + ".tmp.npz")
+    with open(tmp, "wb") as f:
+        np.savez(f, __json__=np.array(json.dumps(plain, default=_json_default)), **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, stem.with_name(stem.name + ".npz"))
 
 
 def load_arrays(stem: Path) -> dict | None:
-    npz, js = stem.with_name(stem.name + ".npz"), stem.with_name(stem.name + ".json")
-    if not (npz.is_file() and js.is_file()):
+    npz = stem.with_name(stem.name + ".npz")
+    if not npz.is_file():
         return None
-    data = json.loads(js.read_text())
-    with np.load(npz, allow_pickle=False) as z:
-        data.update({k: z[k] for k in z.files})
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            data = json.loads(str(z["__json__"]))
+            data.update({k: z[k] for k in z.files if k != "__json__"})
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{npz}: session state is unreadable ({e}); delete it to start the stage afresh") from e
     return data
 
 
@@ -272,8 +292,7 @@ class Session:
             if result is not None:
                 save_arrays(self.workdir / "state" / stage, result_to_dict(result))
             ckpt = self.workdir / "state" / f"{stage}.checkpoint"
-            for ext in (".npz", ".json"):
-                ckpt.with_name(ckpt.name + ext).unlink(missing_ok=True)
+            ckpt.with_name(ckpt.name + ".npz").unlink(missing_ok=True)
             self.save()
 
     def cancel(self) -> None:

@@ -61,9 +61,6 @@ def test_settings_reject_with_parameter_and_range(kw, words):
         assert w in str(e.value), (w, str(e.value))
 
 
-@pytest.mark.xfail(strict=False, reason="core/session.py Settings.validate calls int() unguarded: 'lots', None and "
-                   "NaN escape as bare ValueError/TypeError without the parameter name, 2048.5 is truncated "
-                   "and accepted, seed is not checked; reported to the lead")
 @pytest.mark.parametrize("kw", [{"n_points": "lots"}, {"n_clusters": None}, {"texture_size": 2048.5},
                                 {"seed": -1}, {"n_points": float("nan")}])
 def test_settings_wrong_types_are_value_errors_naming_the_parameter(kw):

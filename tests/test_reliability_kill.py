@@ -261,10 +261,6 @@ def test_kill_during_standin_stages_then_resume(tmp_path, small_recording):
     _results_equal(ref.results, sess.results, stages_for("standin"))
 
 
-@pytest.mark.xfail(strict=False, reason="core/session.py save_arrays replaces the .npz and the .json one after "
-                   "the other: a crash between the two leaves a new npz with the old json (next_frame), and "
-                   "the resumed stage folds a frame twice. Reported to the lead (write one file, or a "
-                   "generation number in both).")
 def test_crash_between_checkpoint_files_resumes_correctly(tmp_path, small_recording, monkeypatch):
     import appfusion.core.session as session_mod
 
