@@ -93,9 +93,14 @@ class VirtualKinect:
         default_total = sum(p.shots * len(p.streams) for p in pr.phases)
         factor = 1.0 if frames is None else frames / default_total
         self.shots, t0 = [], 0.0
+        start = None
         for k, plan in enumerate(pr.phases):
             n = _scaled(plan.shots, factor)
-            poses = plan.orbit.poses(n, np.random.default_rng([self.seed, 3, k]))
+            # The object phases are one continuous hand-held sweep; the mirror ball is its own.
+            follow = start if plan.name != "environment" else None
+            poses = plan.orbit.poses(n, np.random.default_rng([self.seed, 3, k]), follow)
+            if plan.name != "environment":
+                start = plan.orbit.end_state(poses)
             ts = timestamps(n, plan.orbit.duration_s(), t0)
             for T, t in zip(poses, ts):
                 self.shots.append(Shot(len(self.shots), float(t), plan.name, plan.streams, T))

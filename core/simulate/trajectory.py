@@ -45,11 +45,23 @@ class Orbit:
     def duration_s(self) -> float:
         return 360.0 * self.turns / self.speed_deg_s
 
-    def poses(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """n poses (n, 4, 4) evenly along the orbit."""
+    def poses(self, n: int, rng: np.random.Generator, start: tuple[float, float, float] | None = None) -> np.ndarray:
+        """n poses (n, 4, 4) evenly along the orbit.
+
+        start: (azimuth rad, distance m, elevation deg) where the hand-held sensor already
+        is, so a phase that follows another on the same object continues from there
+        (switching streams does not move the sensor); None starts anywhere.
+        """
         s = (np.arange(n) + 0.5) / max(n, 1)
         a0 = rng.uniform(0, 2 * np.pi)
         ph = rng.uniform(0, 2 * np.pi, 12)
+        if start is not None:
+            az0, d0, el0 = start
+            a0 = az0 - 2 * np.pi * self.turns * s[0]
+            # Choose the swing phases so that distance and elevation start where the last phase ended.
+            for k, (x, (lo, hi), f) in enumerate(((d0, self.distance_m, 1.3), (el0, self.elevation_deg, 2.1))):
+                c = np.clip(1.0 - 2.0 * (x - lo) / max(hi - lo, 1e-9), -1.0, 1.0)
+                ph[k] = np.arccos(c) - 2 * np.pi * f * s[0]
         az = a0 + 2 * np.pi * self.turns * s
         d = np.interp(0.5 - 0.5 * np.cos(2 * np.pi * (1.3 * s) + ph[0]), [0, 1], self.distance_m)
         el = np.radians(np.interp(0.5 - 0.5 * np.cos(2 * np.pi * (2.1 * s) + ph[1]), [0, 1], self.elevation_deg))
@@ -61,6 +73,12 @@ class Orbit:
         aim = target + 0.5 * self.jitter_m * np.stack([wobble(5, 0.23), wobble(6, 0.29), wobble(7, 0.19)], 1)
         roll = np.radians(self.jitter_deg) * wobble(8, 0.17) + np.radians(4.0) * wobble(9, 0.05)
         return np.stack([look_at(e, a, r) for e, a, r in zip(eye, aim, roll)])
+
+    def end_state(self, poses: np.ndarray) -> tuple[float, float, float]:
+        """(azimuth, distance, elevation deg) of the last pose, for the next phase's ``start``."""
+        d = poses[-1][:3, 3] - np.asarray(self.target, np.float64)
+        dist = float(np.linalg.norm(d))
+        return float(np.arctan2(d[1], d[0])), dist, float(np.degrees(np.arcsin(d[2] / dist)))
 
 
 def timestamps(n: int, duration_s: float, t0: float) -> np.ndarray:
