@@ -136,6 +136,10 @@ class KinectFusion:
             self._velocity = np.eye(4)
         return res
 
+    def peek(self, depth_m: np.ndarray, T_guess: np.ndarray) -> TrackResult:
+        """Align from ``T_guess`` without changing the tracker's state (to compare starts)."""
+        return self._track_from(self._check_depth(depth_m), np.asarray(T_guess, np.float64))
+
     def _track_from(self, d: np.ndarray, T_prev: np.ndarray) -> TrackResult:
         if self.n_integrated == 0:
             return TrackResult(True, T_prev.copy(), 1.0, 0.0)

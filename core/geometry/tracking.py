@@ -77,6 +77,32 @@ def _points_cam(depth_m: np.ndarray, K: np.ndarray, step: int = 4) -> np.ndarray
     return np.stack([(u * step - K[0, 2]) / K[0, 0] * z, (v * step - K[1, 2]) / K[1, 1] * z, z], 1)
 
 
+def _quarter_turn_symmetric(centers_m) -> bool:
+    C = np.asarray(centers_m, np.float64)
+    R = C @ np.array([[0.0, 1.0], [-1.0, 0.0]])   # rotated by 90 degrees
+    return bool(np.all(np.min(np.linalg.norm(R[:, None] - C[None], axis=2), axis=1) < 1e-6))
+
+
+def _best_labelling(kf: KinectFusion, depth_m: np.ndarray, T_W_board: np.ndarray, T_board_depth: np.ndarray,
+                    markers_meta: dict) -> np.ndarray:
+    """The start pose for a frame whose circles were labelled without a nearby pose.
+
+    A square layout leaves the labelling a quarter turn open; each of the four board
+    frames is tried against the model and the best-fitting one is kept.
+    """
+    turns = range(4) if _quarter_turn_symmetric(markers_meta["centers_m"]) else range(1)
+    best, best_fit = T_W_board @ T_board_depth, -1.0
+    for k in turns:
+        a = k * np.pi / 2
+        Rz = np.eye(4)
+        Rz[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        guess = T_W_board @ Rz @ T_board_depth
+        res = kf.peek(depth_m, guess)
+        if res.ok and res.fitness > best_fit:
+            best, best_fit = guess, res.fitness
+    return best
+
+
 def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases: tuple[str, ...],
                    params: FusionParams) -> Generator[Progress, None, TrackLog]:
     """Track every depth frame of ``phases`` (integrating those of ``integrate_phases``),
@@ -124,7 +150,7 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
                     yield Progress(stage, 0.0, f"{where}: board located in the model "
                                    f"(fit {rel.fitness:.0%}, {rel.rmse_m * 1000:.1f} mm)")
             if T_bd is not None and T_board_W is not None:
-                guess = np.linalg.inv(T_board_W) @ T_bd
+                guess = _best_labelling(kf, depth_m, np.linalg.inv(T_board_W), T_bd, meta["markers"])
             res = kf.track(depth_m, guess)
         else:
             res = kf.track(depth_m)
