@@ -48,6 +48,7 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--out", type=Path, default=DEMO_DIR)
     d.add_argument("--frames", type=_positive_int("--frames", 20, 20000), default=None)
     d.add_argument("--force", action="store_true", help="re-simulate and overwrite the output folder")
+    d.add_argument("--preset", default="three-materials", help="virtual Kinect preset of the built-in session")
     _add_settings_flags(d)
 
     b = sub.add_parser("build", help="build and validate the extension zips")
@@ -134,7 +135,8 @@ def _cmd_demo(args) -> int:
     from . import batch
 
     t0 = time.perf_counter()
-    report = batch.demo(args.out, frames=args.frames, settings=_settings(args), force=args.force)
+    report = batch.demo(args.out, frames=args.frames, settings=_settings(args), force=args.force,
+                        preset=args.preset)
     print(f"[demo] finished in {time.perf_counter() - t0:.1f} s; asset folder: {report['output_dir']}",
           flush=True)
     return 0 if report.get("ok") else 1

@@ -67,7 +67,7 @@ def test_raw_frames_have_the_real_devices_layout(vk, real_raw_dir):
         sim.setdefault(stream, data)
         if len(sim) == 2:
             break
-    sim["ir"] = next(vk.raw_frames(phase="reflectance", start=[i for i, k, s in vk.entries if s == "ir"][0]))[2]
+    sim["ir"] = next(vk.raw_frames(start=[i for i, k, s in vk.entries if s == "ir"][0]))[2]
     for s in ("depth", "ir", "rgb"):
         assert len(sim[s]) == len(real[s]), s
         a, b = decode[s](real[s]), decode[s](sim[s])

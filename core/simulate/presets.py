@@ -102,7 +102,8 @@ def _scan_phases(target_z: float) -> list[PhasePlan]:
     t = (0.0, 0.0, target_z)
     return [
         PhasePlan("environment", ("depth", "rgb"), 40, Orbit((0.0, 0.0, 0.05), (0.40, 0.70), (20.0, 70.0), 1.0)),
-        PhasePlan("geometry", ("depth",), 80, Orbit(t, (0.50, 0.90), (20.0, 70.0), 1.2)),
+        # Depth and IR stream together (paper §8), so the circles stay in view while fusing.
+        PhasePlan("geometry", ("depth", "ir"), 80, Orbit(t, (0.50, 0.90), (20.0, 70.0), 1.2)),
         PhasePlan("reflectance", ("depth", "ir"), 60, Orbit(t, (0.40, 0.75), (15.0, 75.0), 1.5)),
         PhasePlan("albedo", ("depth", "rgb"), 60, Orbit(t, (0.50, 1.00), (20.0, 70.0), 1.0)),
     ]
