@@ -113,6 +113,20 @@ def test_save_blend_atomically_and_reopen(asset_dir, tmp_path):
     assert not (tmp_path / "no-such-dir").exists()
 
 
+def test_camera_frames_the_scan_from_outside(asset_dir):
+    import bpy
+
+    scan = write_scan("pot", asset_dir)
+    bpy.context.view_layer.update()
+    v = np.array([scan.mesh.matrix_world @ p.co for p in scan.mesh.data.vertices])
+    centre, radius = v.mean(0), np.linalg.norm(v - v.mean(0), axis=1).max()
+    cam = np.array(scan.camera.matrix_world.translation)
+    assert np.linalg.norm(cam - centre) > 2 * radius, "the camera must sit outside the object"
+    forward = -np.array(scan.camera.matrix_world.to_3x3().col[2])
+    to_obj = (centre - cam) / np.linalg.norm(centre - cam)
+    assert forward @ to_obj > 0.99, "the camera must look at the object"
+
+
 def test_render_png_tiny(asset_dir, tmp_path):
     write_scan("pot", asset_dir)
     configure_cycles((32, 32), samples=4)

@@ -43,6 +43,9 @@ def write_turntable(name: str, scan: str, camera, center, frames: int = 48, coll
     pivot = tag(bpy.data.objects.new(name, None), scan)
     pivot.location = Vector(center)
     (collection or bpy.context.scene.collection).objects.link(pivot)
+    # matrix_world of freshly placed objects is only computed by a depsgraph update;
+    # without one both read as identity and the camera would land on the pivot.
+    bpy.context.view_layer.update()
     world_matrix = camera.matrix_world.copy()
     camera.parent = pivot
     camera.matrix_parent_inverse = pivot.matrix_world.inverted()
