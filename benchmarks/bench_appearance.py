@@ -51,17 +51,20 @@ def _scene(n_points: int):
     return pts, nrm.astype(np.float32), T, meta, depth, rgb
 
 
-def _median_ms(fn, reps):
+def _runs_ms(fn, reps):
+    """Milliseconds of ``reps`` calls after one warm-up."""
     fn()
     ts = []
     for _ in range(reps):
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(ts))
+    return [1e3 * t for t in ts]
 
 
-def bench_frame(n_points: int, reps: int) -> None:
+def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(1024, 4096)) -> dict:
+    """Median ms of one frame's registration + calibration and histogram update (pass 1), and
+    of S + sums per (integrator, budget) (pass 2, the same registration excluded)."""
     pts, nrm, T, meta, depth, rgb = _scene(n_points)
     src = types.SimpleNamespace(meta=meta)
     geo = types.SimpleNamespace(points_board=pts, normals_board=nrm, frame_ids=np.array([0]), T_board_depth=T[None])
@@ -69,27 +72,56 @@ def bench_frame(n_points: int, reps: int) -> None:
     fr = _Frames(ctx, geo, 0.3)
     d_fr, c_fr = Frame(0, 0.0, "albedo", "depth", depth), Frame(1, 0.0, "albedo", "rgb", rgb)
     idx, L, wo, _ = fr.samples(d_fr, c_fr)
-    print(f"points {n_points}, seen in the frame {len(idx)}")
     hist = RhoDHistogram.empty(n_points)
     D = np.ones((n_points, 3), np.float32)
     labels = (np.arange(n_points) % 3).astype(np.int32)
-    t_reg = _median_ms(lambda: fr.samples(d_fr, c_fr), reps)
-    t_hist = _median_ms(lambda: hist.add(idx, L / D[idx]), reps)
+    r = {"n_points": n_points, "seen": len(idx), "reps": reps, "hist_mb": hist.nbytes / 1e6,
+         "reg": _runs_ms(lambda: fr.samples(d_fr, c_fr), reps),
+         "hist": _runs_ms(lambda: hist.add(idx, L / D[idx]), reps), "pass2": {}}
+    for name in integrators:
+        integ = make_integrator(name, office(128), np.float32([0.05, 0.2, 0.5]))
+        sums = RhoSSums.empty(3)
+        for budget in budgets:
+            sel = np.random.default_rng(0).permutation(len(idx))[:budget]
+            i = idx[sel]
+
+            def step():
+                S = _specular(integ, nrm[i], wo[sel], labels[i], budget)
+                sums.add(labels[i], S, L[sel] - D[i] * 0.5)
+
+            r["pass2"][(name, budget)] = _runs_ms(step, reps)
+    return r
+
+
+def bench_frame(n_points: int, reps: int) -> None:
+    r = measure_frame(n_points, reps)
+    med = np.median
+    t_reg, t_hist = med(r["reg"]), med(r["hist"])
+    print(f"points {n_points}, seen in the frame {r['seen']}")
     print(f"registration + calibration per frame: {t_reg:.1f} ms; histogram update: {t_hist:.1f} ms; "
-          f"pass 1 frame: {t_reg + t_hist:.1f} ms; histogram memory {hist.nbytes / 1e6:.1f} MB")
-    integ = make_integrator("fast", office(128), np.float32([0.05, 0.2, 0.5]))
-    sums = RhoSSums.empty(3)
-    for budget in (1024, 4096):
-        sel = np.random.default_rng(0).permutation(len(idx))[:budget]
-        i = idx[sel]
+          f"pass 1 frame: {t_reg + t_hist:.1f} ms; histogram memory {r['hist_mb']:.1f} MB")
+    for (name, budget), ts in r["pass2"].items():
+        print(f"pass 2, {name}, {budget} S samples per frame: S + sums {med(ts):.1f} ms; "
+              f"pass 2 frame: {t_reg + med(ts):.1f} ms")
 
-        def step():
-            S = _specular(integ, nrm[i], wo[sel], labels[i], budget)
-            sums.add(labels[i], S, L[sel] - D[i] * 0.5)
 
-        t_s = _median_ms(step, reps)
-        print(f"pass 2, fast, {budget} S samples per frame: S + sums {t_s:.1f} ms; "
-              f"pass 2 frame: {t_reg + t_s:.1f} ms")
+def collect(quick: bool) -> list:
+    from appfusion.benchmarks.common import Metric
+
+    integrators = ("fast",) if quick else ("fast", "haar", "exact")
+    r = measure_frame(100_000, 3 if quick else 7, integrators, budgets=(4096,))
+    note = f"{r['n_points']} points, {r['seen']} seen, 640x480" + ("; quick: 3 repeats, fast only" if quick else "")
+    M = lambda name, v, **kw: Metric(name, float(np.median(v)), "ms", min=min(v), max=max(v), runs=len(v),  # noqa: E731
+                                     note=note, **kw)
+    out = [M("appearance: RGB pass 1 registration + calibration per frame", r["reg"]),
+           M("appearance: RGB pass 1 histogram update per frame", r["hist"]),
+           Metric("appearance: rho_d histogram memory", r["hist_mb"], "MB", note=note)]
+    for (name, budget), ts in r["pass2"].items():
+        # registration is shared by both passes; the pass-2 frame is registration + S + sums
+        frame = [a + b for a, b in zip(r["reg"], ts)]
+        out.append(M(f"appearance: RGB update per frame, {name} (pass 2, {budget} S samples)", frame,
+                     target="<= 10" if name == "fast" else None, extra={"s_and_sums_ms": float(np.median(ts))}))
+    return out
 
 
 def bench_sim(frames: int, integrators: list[str], refine: int, percentile: float) -> None:

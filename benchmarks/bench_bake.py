@@ -28,7 +28,9 @@ def sphere(n: int, seed: int = 0):
     return (0.05 * d).astype(np.float32), d.astype(np.float32)
 
 
-def bench_finalize(n_points: int, size: int, repeats: int) -> None:
+def measure_finalize(n_points: int, size: int, repeats: int) -> dict:
+    """Seconds per run of ball pivoting, UVs, rasterising, one RGB map's bake and the whole
+    finalize stage (which writes its folder), on random points of a 5 cm sphere."""
     from appfusion.core.bake.bake import bake_vertex_values, rasterize
     from appfusion.core.bake.mesh import ball_pivot
     from appfusion.core.bake.stage import run_finalize
@@ -53,10 +55,30 @@ def bench_finalize(n_points: int, size: int, repeats: int) -> None:
             for _ in run_finalize(ctx):
                 pass
             steps["stage_total"].append(time.perf_counter() - t)
-    print(f"finalize at {n_points} points, {size}^2 maps ({len(m.faces)} faces, {a.n_charts} charts, "
-          f"{tm.covered.mean():.1%} texels covered), median of {repeats}:")
-    for k, v in steps.items():
+    return {"steps": steps, "n_points": n_points, "size": size, "faces": len(m.faces), "charts": a.n_charts,
+            "covered": float(tm.covered.mean())}
+
+
+def bench_finalize(n_points: int, size: int, repeats: int) -> None:
+    r = measure_finalize(n_points, size, repeats)
+    print(f"finalize at {n_points} points, {size}^2 maps ({r['faces']} faces, {r['charts']} charts, "
+          f"{r['covered']:.1%} texels covered), median of {repeats}:")
+    for k, v in r["steps"].items():
         print(f"  {k:18s} {np.median(v):7.2f} s")
+
+
+def collect(quick: bool) -> list:
+    from appfusion.benchmarks.common import Metric
+
+    n, size = (10_000, 512) if quick else (100_000, 2048)
+    r = measure_finalize(n, size, 1)
+    note = f"{n} points, {size}^2 maps, {r['faces']} faces, {r['charts']} charts, one run" \
+        + ("; quick: fewer points, smaller maps" if quick else "")
+    label = {"ball_pivot": "ball pivoting", "unwrap": "UV unwrap", "rasterize": "atlas rasterise",
+             "bake_one_rgb_map": "bake one RGB map", "stage_total": "whole stage (all maps + export)"}
+    return [Metric(f"bake: finalize {label[k]}", float(np.median(v)), "s", min=min(v), max=max(v), runs=len(v),
+                   note=note)
+            for k, v in r["steps"].items()]
 
 
 # ------------------------------------------------------------------ mapping study

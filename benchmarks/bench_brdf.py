@@ -30,11 +30,14 @@ def table51(quick: bool) -> None:
           f"bistatic {100 * max(r['err_bistatic'] for r in rows):.3f}%")
 
 
-def live(n_points: int = 100_000, n_frames: int = 40, res: int = 32) -> None:
+def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_refresh: int = 6,
+                 n_fit: int = 5) -> dict:
+    """Milliseconds per frame of fusion (frames 4..) and host work, per warm refresh (3..),
+    per Ward fit of one buffer and of 256 batched, and the buffers' memory in MB."""
     import jax.numpy as jnp
 
     from appfusion.core.brdf import brdf_cut, hbsab, synth
-    from appfusion.core.brdf.fit import FitConfig
+    from appfusion.core.brdf.fit import FitConfig, fit, fit_batch
     from appfusion.core.brdf.fusion import fuse_frame
     from appfusion.core.geometry.registration import project_visible
 
@@ -83,34 +86,73 @@ def live(n_points: int = 100_000, n_frames: int = 40, res: int = 32) -> None:
     fc = FitConfig(w_min=2.0, diffuse="fit", bistatic=True)
     prev = None
     ref = []
-    for i in range(6):
+    for i in range(n_refresh):
         t0 = time.perf_counter()
         prev = brdf_cut.refresh(tree, leaf_sums, 4, cfg, fc, prev=prev, restart=(i == 0))
         ref.append((time.perf_counter() - t0) * 1e3)
     t0 = time.perf_counter()
     brdf_cut.refresh(tree, leaf_sums, 4, cfg, fc, restart=True)
     fresh = (time.perf_counter() - t0) * 1e3
+    one = jnp.asarray(leaf_sums[int(np.argmax(leaf_sums[..., 0].sum(1)))])
+    fit_one, fit_leaves = [], []
+    for i in range(n_fit + 1):   # the first call compiles
+        t0 = time.perf_counter()
+        fit(one, fc)["alpha"].block_until_ready()
+        t1 = time.perf_counter()
+        fit_batch(leaf_sums[:256], fc)   # as many buffers as a typical cut
+        t2 = time.perf_counter()
+        if i:
+            fit_one.append((t1 - t0) * 1e3)
+            fit_leaves.append((t2 - t1) * 1e3)
 
     E, C = res * res, hbsab.NCH
-    leaf_mb = leaf_sums.nbytes / 2**20
-    node_w_mb = tree.n_nodes * E * 4 / 2**20
-    cut = len(prev.cut)
-    cut_mb = cut * E * C * 4 / 2**20
-    cluster_mb = prev.k * E * C * 4 / 2**20
-    per_point_mb = (P.nbytes + N.nbytes + F.nbytes + 2 * tree.leaf_of_point.nbytes + idx_p.nbytes + cnt_p.nbytes) / 2**20
-    print(f"\nlive: {n_points} points, {tree.n_leaves} leaves / {tree.n_nodes} nodes (min leaf {cfg.min_leaf}, "
-          f"tree built in {t_tree:.2f} s), HBSAB {res}^2 x {C} channels, {n_frames} frames, median "
-          f"{int(np.median(seen_n))} points seen per frame")
-    print(f" per-frame fusion (jitted scatter-add, after compile): median {np.median(fuse_ms[3:]):.2f} ms "
-          f"(host gather + padding {np.median(host_ms[3:]):.2f} ms) [target <= 10 ms]")
-    print(f" registration project_visible (geometry package): median {np.median(reg):.1f} ms")
-    print(f" cluster refresh, warm-started (after compile): median {np.median(ref[2:]):.1f} ms; "
-          f"fresh k-means++ with {cfg.restarts} restarts {fresh:.1f} ms; cut {cut} nodes, "
-          f"{int(prev.cut_reliable.sum())} reliable [target <= 100 ms]")
-    print(f" memory: leaf buffers {leaf_mb:.1f} MB (persistent), node weights {node_w_mb:.1f} MB + cut buffers "
-          f"{cut_mb:.1f} MB + cluster buffers {cluster_mb:.2f} MB (during a refresh), per-point arrays "
-          f"{per_point_mb:.1f} MB; total {leaf_mb + node_w_mb + cut_mb + cluster_mb + per_point_mb:.1f} MB "
-          f"[target <= 256 MB]")
+    per_point = P.nbytes + N.nbytes + F.nbytes + 2 * tree.leaf_of_point.nbytes + idx_p.nbytes + cnt_p.nbytes
+    mem = {"leaf buffers": leaf_sums.nbytes / 2**20, "node weights": tree.n_nodes * E * 4 / 2**20,
+           "cut buffers": len(prev.cut) * E * C * 4 / 2**20, "cluster buffers": prev.k * E * C * 4 / 2**20,
+           "per-point arrays": per_point / 2**20}
+    return {"n_points": n_points, "n_frames": n_frames, "res": res, "channels": C, "n_leaves": tree.n_leaves,
+            "n_nodes": tree.n_nodes, "min_leaf": cfg.min_leaf, "restarts": cfg.restarts, "tree_s": t_tree,
+            "seen": seen_n, "fuse_ms": fuse_ms[3:], "host_ms": host_ms[3:], "reg_ms": reg, "refresh_ms": ref[2:],
+            "fresh_ms": fresh, "cut": len(prev.cut), "reliable": int(prev.cut_reliable.sum()),
+            "fit_one_ms": fit_one, "fit_leaves_ms": fit_leaves, "mem_mb": mem}
+
+
+def live(n_points: int = 100_000, n_frames: int = 40, res: int = 32) -> None:
+    r = measure_live(n_points, n_frames, res)
+    med = np.median
+    mem = r["mem_mb"]
+    print(f"\nlive: {n_points} points, {r['n_leaves']} leaves / {r['n_nodes']} nodes (min leaf {r['min_leaf']}, "
+          f"tree built in {r['tree_s']:.2f} s), HBSAB {res}^2 x {r['channels']} channels, {n_frames} frames, median "
+          f"{int(med(r['seen']))} points seen per frame")
+    print(f" per-frame fusion (jitted scatter-add, after compile): median {med(r['fuse_ms']):.2f} ms "
+          f"(host gather + padding {med(r['host_ms']):.2f} ms) [target <= 10 ms]")
+    print(f" registration project_visible (geometry package): median {med(r['reg_ms']):.1f} ms")
+    print(f" cluster refresh, warm-started (after compile): median {med(r['refresh_ms']):.1f} ms; "
+          f"fresh k-means++ with {r['restarts']} restarts {r['fresh_ms']:.1f} ms; cut {r['cut']} nodes, "
+          f"{r['reliable']} reliable [target <= 100 ms]")
+    print(f" Ward fit: one buffer {med(r['fit_one_ms']):.2f} ms, 256 buffers batched "
+          f"{med(r['fit_leaves_ms']):.1f} ms")
+    print(" memory: " + ", ".join(f"{k} {v:.1f} MB" for k, v in mem.items())
+          + f"; total {sum(mem.values()):.1f} MB [target <= 256 MB]")
+
+
+def collect(quick: bool) -> list:
+    from appfusion.benchmarks.common import Metric
+
+    r = measure_live(n_frames=12 if quick else 40, n_refresh=3 if quick else 6, n_fit=2 if quick else 5)
+    note = (f"quick: {len(r['fuse_ms'])} frames, {len(r['refresh_ms'])} refreshes" if quick else "") \
+        + f"; {r['n_points']} points, {r['n_leaves']} leaves, HBSAB {r['res']}^2"
+    M = lambda name, v, **kw: Metric(name, float(np.median(v)), "ms", min=min(v), max=max(v), runs=len(v),  # noqa: E731
+                                     note=note.lstrip("; "), **kw)
+    mem = r["mem_mb"]
+    return [M("brdf: IR fusion per frame", r["fuse_ms"], target="<= 10", extra={"host_ms": float(np.median(r["host_ms"]))}),
+            M("brdf: IR host gather + padding per frame", r["host_ms"]),
+            M("brdf: cluster refresh (warm-started)", r["refresh_ms"], target="<= 100",
+              extra={"fresh_ms": r["fresh_ms"], "cut_nodes": r["cut"]}),
+            M("brdf: Ward fit, one buffer", r["fit_one_ms"]),
+            M("brdf: Ward fit, 256 buffers batched", r["fit_leaves_ms"]),
+            Metric("brdf: memory of all IR buffers", sum(mem.values()), "MB", target="<= 256",
+                   note=note.lstrip("; "), extra={k: round(v, 2) for k, v in mem.items()})]
 
 
 def main() -> None:

@@ -24,14 +24,16 @@ from appfusion.core.geometry.registration import project_visible  # noqa: E402
 from test_geometry_scene import K_DEPTH, Scene, bunny_vertices_faces, orbit, render_depth  # noqa: E402
 
 
-def main(n: int = 40) -> None:
+def measure(n: int = 40, proj_repeats: int = 20) -> dict:
+    """Seconds per frame (frames 4..n) of track, integrate, model ray-cast and ICP, and of
+    ``proj_repeats`` project_visible calls at 100k points; plus the fusion parameters."""
     v, f = bunny_vertices_faces(ROOT.parent / "shared" / "data" / "meshes")
     sc = Scene(meshes=[(v, f, (0.6, 0.6, 0.6))]).build()
     poses = orbit(300, 0.6, 40, target=(0, 0, 0.06))[:n]
     rng = np.random.default_rng(0)
     depths = [render_depth(sc, T, 0.002, rng) for T in poses]
     kf = KinectFusion(K_DEPTH, (480, 640), FusionParams(), poses[0])
-    t_track, t_int, t_ray, t_icp = [], [], [], []
+    r = {"track": [], "integrate": [], "raycast": [], "icp": [], "project": [], "params": kf.p}
     for k, d in enumerate(depths):
         t0 = time.perf_counter()
         kf.track(d)
@@ -39,8 +41,8 @@ def main(n: int = 40) -> None:
         kf.integrate(d)
         t2 = time.perf_counter()
         if k >= 3:   # after jit compilation and a few integrations
-            t_track.append(t1 - t0)
-            t_int.append(t2 - t1)
+            r["track"].append(t1 - t0)
+            r["integrate"].append(t2 - t1)
             s = kf.p.track_scale
             Ks = K_DEPTH.copy()
             Ks[:2] /= s
@@ -49,23 +51,48 @@ def main(n: int = 40) -> None:
             t4 = time.perf_counter()
             icp_point_to_plane(d[::s, ::s], md, Ks, np.eye(4), kf.p.iterations)
             t5 = time.perf_counter()
-            t_ray.append(t4 - t3)
-            t_icp.append(t5 - t4)
-    med = lambda x: 1000 * float(np.median(x))  # noqa: E731
-    per = med(np.add(t_track, t_int))
-    print(f"frames timed: {len(t_track)} (640x480, voxel {kf.p.voxel_m * 1000:.0f} mm, track scale 1/{kf.p.track_scale})")
-    print(f"track median {med(t_track):.1f} ms  (ray-cast {med(t_ray):.1f} ms + ICP {med(t_icp):.1f} ms)")
-    print(f"integrate median {med(t_int):.1f} ms")
-    print(f"tracking + integration: {per:.1f} ms/frame = {1000 / per:.1f} fps")
+            r["raycast"].append(t4 - t3)
+            r["icp"].append(t5 - t4)
     dirs = rng.normal(size=(100_000, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     P = (dirs * 0.08 + [0, 0, 0.1]).astype(np.float32)
-    ts = []
-    for _ in range(20):
+    for _ in range(proj_repeats):
         t0 = time.perf_counter()
         project_visible(P, dirs.astype(np.float32), poses[0], K_DEPTH, (480, 640))
-        ts.append(time.perf_counter() - t0)
-    print(f"project_visible 100k points (z-buffer): median {med(ts):.1f} ms")
+        r["project"].append(time.perf_counter() - t0)
+    return r
+
+
+def collect(quick: bool) -> list:
+    from appfusion.benchmarks.common import Metric
+
+    r = measure(12 if quick else 40, 5 if quick else 20)
+    note = "quick: 9 frames timed" if quick else ""
+    ms = lambda x: [1000 * t for t in x]  # noqa: E731
+    M = lambda name, v, **kw: Metric(name, float(np.median(v)), kw.pop("unit", "ms"), min=min(v), max=max(v),  # noqa: E731
+                                     runs=len(v), **kw)
+    fps = [1 / (a + b) for a, b in zip(r["track"], r["integrate"])]
+    p = r["params"]
+    return [M("geometry: tracking + integration at 640x480", fps, unit="fps", target=">= 30",
+              paper="7-16 (whole system, 4-core i7-3770K); sensor 30", note=note,
+              extra={"voxel_mm": p.voxel_m * 1000, "track_scale": p.track_scale}),
+            M("geometry: track per frame", ms(r["track"]), note=note),
+            M("geometry: model ray-cast per frame", ms(r["raycast"]), note=note),
+            M("geometry: ICP per frame", ms(r["icp"]), note=note, extra={"iterations": str(p.iterations)}),
+            M("geometry: integrate per frame", ms(r["integrate"]), note=note),
+            M("geometry: project_visible at 100k points", ms(r["project"]), note=note)]
+
+
+def main(n: int = 40) -> None:
+    r = measure(n)
+    p = r["params"]
+    med = lambda x: 1000 * float(np.median(x))  # noqa: E731
+    per = med(np.add(r["track"], r["integrate"]))
+    print(f"frames timed: {len(r['track'])} (640x480, voxel {p.voxel_m * 1000:.0f} mm, track scale 1/{p.track_scale})")
+    print(f"track median {med(r['track']):.1f} ms  (ray-cast {med(r['raycast']):.1f} ms + ICP {med(r['icp']):.1f} ms)")
+    print(f"integrate median {med(r['integrate']):.1f} ms")
+    print(f"tracking + integration: {per:.1f} ms/frame = {1000 / per:.1f} fps")
+    print(f"project_visible 100k points (z-buffer): median {med(r['project']):.1f} ms")
 
 
 if __name__ == "__main__":

@@ -61,6 +61,60 @@ def _time(fn, reps=3):
     return float(np.median(ts))
 
 
+def measure(envs=("office", "sim-office"), integrators=("fast", "haar"), queries: int = 1500,
+            min_cos: float = 0.3, timing_points: int = 100_000, reps: int = 3) -> list[dict]:
+    """One row per (env, integrator, alpha): D/S relative errors against ``exact``, memory,
+    build seconds and the median ms per 100k evaluations of D and S (haar: one timed run)."""
+    n, v = _queries(queries, min_cos)
+    big_n, big_v = _queries(timing_points, min_cos, seed=1)
+    rows = []
+    for env_name in envs:
+        env = _env(env_name)
+        ex = make_integrator("exact", env, ALPHAS)
+        De = np.asarray(ex.diffuse(n))
+        Se = [np.asarray(ex.specular(n, v, np.full(len(n), k))) for k in range(len(ALPHAS))]
+        for name in integrators:
+            t = time.perf_counter()
+            it = make_integrator(name, env, ALPHAS)
+            build = time.perf_counter() - t
+            d = _rel(np.asarray(it.diffuse(n)), De)
+            scale = 1e5 / timing_points * 1e3
+            td = _time(lambda: it.diffuse(big_n), reps) * scale
+            cl = np.arange(len(big_n)) % len(ALPHAS)
+            ts = _time(lambda: it.specular(big_n, big_v, cl), reps=1 if name == "haar" else reps) * scale
+            for k, a in enumerate(ALPHAS):
+                s = _rel(np.asarray(it.specular(n, v, np.full(len(n), k))), Se[k])
+                rows.append({"env": env_name, "integrator": name, "alpha": float(a), "d_mean": float(d.mean()),
+                             "d_p99": float(np.percentile(d, 99)), "s_mean": float(s.mean()),
+                             "s_p99": float(np.percentile(s, 99)), "memory_mb": it.nbytes / 1e6, "build_s": build,
+                             "d_ms_100k": td, "s_ms_100k": ts, "queries": len(n), "timing_points": timing_points})
+    return rows
+
+
+def collect(quick: bool) -> list:
+    from appfusion.benchmarks.common import Metric
+
+    rows = measure(envs=("office",) if quick else ("office", "sim-office"),
+                   integrators=("fast",) if quick else ("fast", "haar"), queries=500 if quick else 1500, timing_points=20_000 if quick else 100_000, reps=1 if quick else 3)
+    note = "quick: fast only, office only, 20k evaluations timed once" if quick else "office + sim-office"
+    out = []
+    for name in dict.fromkeys(r["integrator"] for r in rows):
+        rs = [r for r in rows if r["integrator"] == name and r["alpha"] == ALPHAS[0]]  # one row per env
+        for key, label, unit, kw in (
+                ("d_ms_100k", "D per 100k evaluations", "ms", {}),
+                ("s_ms_100k", "S per 100k evaluations", "ms", {}),
+                ("memory_mb", "lighting precompute memory", "MB", {"paper": "9.1 GB + 145 MB (500 alphas)"}),
+                ("build_s", "precompute build", "s", {})):
+            v = [r[key] for r in rs]
+            out.append(Metric(f"shading: {name} {label}", float(np.median(v)), unit, min=min(v), max=max(v),
+                              runs=len(v), note=note, **kw))
+        err = [r for r in rows if r["integrator"] == name]
+        out.append(Metric(f"shading: {name} S mean relative error (worst alpha, env)", max(r["s_mean"] for r in err),
+                          "", target="<= 0.02" if name == "fast" else None, note=note,
+                          extra={"s_p99_worst": max(r["s_p99"] for r in err), "d_mean_worst": max(r["d_mean"] for r in err)}))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--queries", type=int, default=1500)
@@ -69,30 +123,14 @@ def main() -> None:
     ap.add_argument("--integrators", default="fast,haar")
     ap.add_argument("--timing-points", type=int, default=100_000)
     args = ap.parse_args()
-    n, v = _queries(args.queries, args.min_cos)
-    big_n, big_v = _queries(args.timing_points, args.min_cos, seed=1)
-    print(f"queries per alpha: {len(n)}, n.wo >= {args.min_cos}; timing at {args.timing_points} evaluations")
+    rows = measure(args.envs.split(","), args.integrators.split(","), args.queries, args.min_cos, args.timing_points)
+    print(f"queries per alpha: {rows[0]['queries']}, n.wo >= {args.min_cos}; timing at {args.timing_points} evaluations")
     print("| env | integrator | alpha | D mean | D p99 | S mean | S p99 | memory MB | build s | D ms/100k | S ms/100k |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for env_name in args.envs.split(","):
-        env = _env(env_name)
-        ex = make_integrator("exact", env, ALPHAS)
-        De = np.asarray(ex.diffuse(n))
-        Se = [np.asarray(ex.specular(n, v, np.full(len(n), k))) for k in range(len(ALPHAS))]
-        for name in args.integrators.split(","):
-            t = time.perf_counter()
-            it = make_integrator(name, env, ALPHAS)
-            build = time.perf_counter() - t
-            d = _rel(np.asarray(it.diffuse(n)), De)
-            scale = 1e5 / args.timing_points * 1e3
-            td = _time(lambda: it.diffuse(big_n)) * scale
-            cl = np.arange(len(big_n)) % len(ALPHAS)
-            ts = _time(lambda: it.specular(big_n, big_v, cl), reps=1 if name == "haar" else 3) * scale
-            for k, a in enumerate(ALPHAS):
-                s = _rel(np.asarray(it.specular(n, v, np.full(len(n), k))), Se[k])
-                print(f"| {env_name} | {name} | {a:g} | {d.mean():.4f} | {np.percentile(d, 99):.4f} | "
-                      f"{s.mean():.4f} | {np.percentile(s, 99):.4f} | {it.nbytes / 1e6:.1f} | {build:.1f} | "
-                      f"{td:.0f} | {ts:.0f} |", flush=True)
+    for r in rows:
+        print(f"| {r['env']} | {r['integrator']} | {r['alpha']:g} | {r['d_mean']:.4f} | {r['d_p99']:.4f} | "
+              f"{r['s_mean']:.4f} | {r['s_p99']:.4f} | {r['memory_mb']:.1f} | {r['build_s']:.1f} | "
+              f"{r['d_ms_100k']:.0f} | {r['s_ms_100k']:.0f} |")
     print("paper (500 alphas): 9.1 GB wavelet BRDF slices + 145 MB pre-rotated environment")
 
 
