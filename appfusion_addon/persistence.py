@@ -34,7 +34,7 @@ def sync_scene(scene) -> None:
         if s in done:
             has = (workdir / "state" / f"{s}.npz").is_file()
             row.state, row.fraction = ("DONE" if has else "SKIPPED"), 1.0
-        elif (workdir / "state" / f"{s}.checkpoint.json").is_file():
+        elif (workdir / "state" / f"{s}.checkpoint.npz").is_file():
             row.state = "CANCELLED"
             row.message = "checkpoint saved: start the stage to resume"
         elif row.state == "RUNNING":
