@@ -166,7 +166,7 @@ def _write_blender(sess: Session, output: Path, report: dict, render: bool, log,
 
 
 def demo(out: str | Path, frames: int | None = None, settings: Settings | None = None,
-         force: bool = False, preset: str = "three-materials", log=_log) -> dict:
+         force: bool = False, preset: str = "spot", log=_log) -> dict:
     """Simulate the built-in session (mirror ball, then the object) and scan it."""
     from ..core.simulate.session import simulate_recording
 

@@ -48,7 +48,7 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--out", type=Path, default=DEMO_DIR)
     d.add_argument("--frames", type=_positive_int("--frames", 20, 20000), default=None)
     d.add_argument("--force", action="store_true", help="re-simulate and overwrite the output folder")
-    d.add_argument("--preset", default="three-materials", help="virtual Kinect preset of the built-in session")
+    d.add_argument("--preset", default="spot", help="virtual Kinect preset of the built-in session (default spot)")
     _add_settings_flags(d)
 
     b = sub.add_parser("build", help="build and validate the extension zips")
