@@ -169,6 +169,8 @@ COMMANDS = {"test": _cmd_test, "simulate": _cmd_simulate, "import": _cmd_import,
 
 
 def main(argv: list[str]) -> int:
+    if argv[:1] == ["test"]:  # everything after "test" belongs to pytest, flags included
+        return _cmd_test(argparse.Namespace(pytest_args=argv[1:]))
     args = _parser().parse_args(argv)
     from ..core.kinect.errors import KinectError
 
