@@ -68,6 +68,9 @@ class KinectFusion:
         import open3d.core as o3c
 
         self._o3d, self._o3c = o3d, o3c
+        # The CPU ray-cast logs every buffer reallocation as INFO/WARNING, hundreds per scan;
+        # tracking reports its own state through Progress.
+        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
         self.p = params or FusionParams()
         self.K = np.asarray(K, np.float64)
         self.shape = (int(shape[0]), int(shape[1]))
