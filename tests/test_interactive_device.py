@@ -61,7 +61,7 @@ def test_unplug_mid_stage_then_resume(empty_scene, tmp_path):
     assert "DeviceGone" in err and "valid recording" in err
     assert validate_recording(tmp_path / "capture-001.afrec") == []
     assert live_src.recorder.stats.written >= 60 and live_src.recorder.stats.dropped == 0
-    ckpt = tmp_path / "s.session" / "state" / "reflectance.checkpoint.json"
+    ckpt = tmp_path / "s.session" / "state" / "reflectance.checkpoint.npz"
     assert ckpt.is_file()
     assert sess.can_start("reflectance") == (True, "")
 

@@ -8,27 +8,15 @@ ones are still being written).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from appfusion.core.frames import Frame, paired_depth_ir
+from appfusion.core.geometry.stage import GeometryResult
 from appfusion.core.session import Progress
 
 N = 500
-
-
-@dataclass
-class FakeGeometry:
-    points_board: np.ndarray
-    normals_board: np.ndarray
-    mesh_vertices_board: np.ndarray
-    mesh_faces: np.ndarray
-    frame_ids: np.ndarray
-    frame_times: np.ndarray
-    T_board_depth: np.ndarray
-    board_found: bool = True
-    lost_frame_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 @dataclass
@@ -67,14 +55,14 @@ class SyntheticSource:
                 yield Frame(i, k / self.fps, self.phase, s, np.full(self.shape, k, np.uint16))
 
 
-def blob_geometry(n: int = N, seed: int = 0) -> FakeGeometry:
+def blob_geometry(n: int = N, seed: int = 0) -> GeometryResult:
     """n points on a small sphere, with a triangle mesh over a subset of them."""
     rng = np.random.default_rng(seed)
     nrm = rng.normal(size=(n, 3)).astype(np.float32)
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     pts = (0.05 * nrm).astype(np.float32)
     faces = np.array([[i, i + 1, i + 2] for i in range(0, n - 2, 3)], np.int32)
-    return FakeGeometry(pts, nrm, pts.copy(), faces, np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4)))
+    return GeometryResult(pts, nrm, pts.copy(), faces, np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4)), True)
 
 
 def geometry_stage(ctx):
@@ -131,8 +119,9 @@ def groundtruth_stages(src) -> dict:
         ids = np.array(sorted(gt.poses), np.int64)
         yield Progress("geometry", 1.0, "ground-truth geometry", {"T_board_depth": gt.poses[int(ids[-1])]})
         v = obj["vertices"].astype(np.float32)
-        return FakeGeometry(v, obj["normals"].astype(np.float32), v.copy(), obj["faces"].astype(np.int32),
-                            ids, np.array([times[int(i)] for i in ids]), np.stack([gt.poses[int(i)] for i in ids]))
+        return GeometryResult(v, obj["normals"].astype(np.float32), v.copy(), obj["faces"].astype(np.int32),
+                              ids, np.array([times[int(i)] for i in ids]), np.stack([gt.poses[int(i)] for i in ids]),
+                              True)
 
     def environment(ctx):
         yield Progress("environment", 1.0, "ground-truth environment")

@@ -96,7 +96,7 @@ def test_cancel_keeps_checkpoint_and_resume_continues(empty_scene, runner, tmp_p
     live = runner.attach(empty_scene, _session(tmp_path, feed))
     _run(runner, empty_scene, "geometry")
     runner.start_stage(empty_scene, "reflectance")
-    while not (tmp_path / "s.session" / "state" / "reflectance.checkpoint.json").is_file():
+    while not (tmp_path / "s.session" / "state" / "reflectance.checkpoint.npz").is_file():
         assert runner.tick(empty_scene, 0.01)
     runner.cancel(empty_scene)
     props = empty_scene.appfusion
