@@ -155,7 +155,10 @@ def check_recording(cap: Capture, exact_damage: bool = True) -> dict:
         rec_ts = [e["device_ts"] for e in lines]
         assert rec_ts == sorted(rec_ts) and len(set(rec_ts)) == len(rec_ts)
         lead = sum(t < rec_ts[0] for t in sent_ts) if rec_ts else len(sent_ts)
-        assert lead <= 1, f"{stream}: {lead} frames before the first recorded one"   # first SOF lost
+        # Before the first start-of-frame is caught nothing is synced, so a loss there cannot be
+        # counted; with bursts on, the burst can also take the second frame's start (thread timing
+        # decides which packets a burst hits, so this varies run to run).
+        assert lead <= 2, f"{stream}: {lead} frames before the first recorded one"
         for a, b, line in zip(rec_ts, rec_ts[1:], lines[1:]):
             # by the device clock: frames the host missed during a stall were never 'sent' to it
             missing = round((b - a) / TICKS_PER_FRAME) - 1
