@@ -251,11 +251,14 @@ def kill_and_resume(rec: Path, work: Path, kind: str, delays: list[float], imple
 
 def test_kill_during_standin_stages_then_resume(tmp_path, small_recording):
     ref = Session(RecordingSource(small_recording), implementations=STANDINS)
+    t0 = time.perf_counter()
     for _ in ref.run(stages_for("standin")):
         pass
+    run_s = time.perf_counter() - t0
     rng = np.random.default_rng(int(os.environ.get("APPFUSION_KILL_SEED", time.time_ns() % 2**31)))
-    # the stand-ins take ~0.07 s a frame over 14 frames: kill points spread over all three stages
-    delays = [float(x) for x in rng.uniform(0.0, 1.0, POINTS)]
+    # Kill points spread over the stand-in stages, scaled to what the same run took here
+    # (each child resumes the last, so later points land in later stages).
+    delays = [float(x) * run_s for x in rng.uniform(0.0, 0.66, POINTS)]
     sess = kill_and_resume(small_recording, tmp_path / "work", "standin", delays, STANDINS)
     assert sess.done == stages_for("standin")
     _results_equal(ref.results, sess.results, stages_for("standin"))
