@@ -19,9 +19,6 @@ import pytest
 
 from appfusion.core.session import STAGES, Session, Settings
 
-# Known NaN placeholders, reported to their owners; listed, not failed, until fixed.
-KNOWN_NON_FINITE = {("finalize", "fit_residual"): "core/bake/stage.py fills NaN for 'no fit' when there is "
-                                                  "no reflectance result"}
 # What a warning must mention when a stage has nothing to work with.
 MISSING_WORDS = ("no ", "missing", "never", "not ", "lost", "too few", "nothing", "needs", "without")
 
@@ -107,7 +104,7 @@ def run_session(plan: dict, work: Path) -> list[str]:
             if not any(any(w in m.lower() for w in MISSING_WORDS) for m in warns):
                 problems.append(f"{name}: {stage} returned nothing and its warnings {warns} name nothing missing")
             continue
-        bad = [b for b in non_finite(result) if (stage, b.split(" ")[0]) not in KNOWN_NON_FINITE]
+        bad = non_finite(result)
         if bad:
             problems.append(f"{name}: {stage} result has NaN/inf in {', '.join(bad)}")
     return problems

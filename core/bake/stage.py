@@ -8,7 +8,9 @@ and ``["environment"]`` (env_equirect). Writes into
 - ``mesh.obj`` (UVs and normals, board frame, metres) and the EXR maps of ``export.MAP_FILES``;
 - ``environment.exr`` when there is an environment;
 - ``clusters.json``: per cluster the Ward α, ρs, the Principled parameters, the point
-  count and the fit residual.
+  count and the fit residual; a cluster whose α was not fitted (no reflectance result,
+  or too few IR samples) says ``"alpha_fitted": false``, ``"fit_residual": null`` and
+  why in ``"no_fit_reason"``, and gets the default α.
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ from .uv import unwrap
 
 STAGE = "finalize"
 DEFAULT_ALPHA = 0.2  # Ward α when there is no reflectance result (a mid gloss)
+NO_FIT = -1.0  # fit_residual of a cluster whose α was not fitted (a residual is never negative)
 
 
 @dataclass
@@ -35,7 +38,10 @@ class AssetResult:
     """The asset written to ``output_dir``.
 
     vertices (A, 3) float32, faces (F, 3) int32, uv (A, 2) float32: the atlas mesh as in
-    mesh.obj. Per cluster (K,): ward_alpha, roughness, specular_ior_level, f0, point_count, fit_residual; specular_tint (K, 3), rho_s (K, 3).
+    mesh.obj. Per cluster (K,): ward_alpha, roughness, specular_ior_level, f0, point_count;
+    alpha_fitted (bool: ward_alpha is the reflectance stage's fit, else DEFAULT_ALPHA);
+    fit_residual (the fit's weighted RMS, NO_FIT where alpha_fitted is False);
+    specular_tint (K, 3), rho_s (K, 3). Everything finite.
     files: {name: path} of everything written.
     """
 
@@ -51,6 +57,7 @@ class AssetResult:
     f0: np.ndarray
     point_count: np.ndarray
     fit_residual: np.ndarray
+    alpha_fitted: np.ndarray
     texture_size: int
     spacing_m: float
     n_charts: int
@@ -84,15 +91,17 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
 
     if refl is not None:
         labels = np.asarray(refl.labels, np.int32)
-        alpha_k = np.asarray(refl.alpha, np.float32)
-        resid_k = np.asarray(getattr(refl, "fit_rms", np.full(len(alpha_k), np.nan)), np.float64)
         if labels.shape != (n,):
             raise ValueError(f"reflectance.labels: shape {labels.shape}, expected ({n},) for the geometry's points")
-        if labels.min() < 0 or labels.max() >= len(alpha_k):
-            raise ValueError(f"reflectance.labels: values outside 0..{len(alpha_k) - 1}")
+        if n and (labels.min() < 0 or labels.max() >= len(refl.alpha)):
+            raise ValueError(f"reflectance.labels: values outside 0..{len(refl.alpha) - 1}")
+        alpha_k, resid_k, fitted, reasons = fitted_alphas(refl)
+        for c in np.flatnonzero(~fitted):
+            ctx.warn(f"finalize: cluster {c}: no Ward fit, the default alpha {DEFAULT_ALPHA} is used ({reasons[c]})")
     else:
         ctx.warn(f"finalize: no reflectance result; one cluster with Ward alpha {DEFAULT_ALPHA}")
-        labels, alpha_k, resid_k = np.zeros(n, np.int32), np.array([DEFAULT_ALPHA], np.float32), np.array([np.nan])
+        labels, alpha_k = np.zeros(n, np.int32), np.array([DEFAULT_ALPHA], np.float32)
+        resid_k, fitted, reasons = np.array([NO_FIT]), np.zeros(1, bool), ["no reflectance result"]
     k = len(alpha_k)
     if alb is not None:
         rho_d = np.asarray(alb.rho_d, np.float32)
@@ -148,7 +157,8 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
     clusters = [{
         "id": int(c), "ward_alpha": float(alpha_k[c]), "rho_s": [float(x) for x in rho_s_k[c]],
         "rho_s_measured": alb is not None, "point_count": int(count_k[c]),
-        "fit_residual": None if not np.isfinite(resid_k[c]) else float(resid_k[c]),
+        "alpha_fitted": bool(fitted[c]), "fit_residual": float(resid_k[c]) if fitted[c] else None,
+        **({} if fitted[c] else {"no_fit_reason": reasons[c]}),
         "principled": {"roughness": float(params.roughness[c]),
                        "specular_ior_level": float(params.specular_ior_level[c]),
                        "ior": float(params.ior), "specular_tint": [float(x) for x in params.specular_tint[c]],
@@ -160,6 +170,26 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
     return AssetResult(
         str(out), mesh.vertices[src], atlas.faces, atlas.uv, alpha_k, rho_s_k,
         params.roughness.astype(np.float32), params.specular_ior_level.astype(np.float32),
-        params.specular_tint.astype(np.float32), params.f0.astype(np.float32), count_k.astype(np.int64), resid_k,
+        params.specular_tint.astype(np.float32), params.f0.astype(np.float32), count_k.astype(np.int64), resid_k, fitted,
         size, float(mesh.spacing_m), atlas.n_charts, mesh.n_holes_filled,
         float(seen.mean()) if n else 0.0, alb is not None, files)
+
+
+def fitted_alphas(refl) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """Per cluster of a reflectance result: alpha (K,) float32 (DEFAULT_ALPHA where the fit
+    does not hold), fit residual (K,) float64 (NO_FIT there), fitted (K,) bool and the
+    reason of each unfitted cluster ("" where fitted): the reflectance stage's message
+    about it when there is one."""
+    alpha = np.asarray(refl.alpha, np.float32)
+    k = len(alpha)
+    ok = np.asarray(getattr(refl, "fit_ok", np.ones(k, bool)), bool)
+    resid = np.asarray(getattr(refl, "fit_rms", np.full(k, NO_FIT)), np.float64)
+    n_samples = np.asarray(getattr(refl, "n_samples", np.zeros(k, np.int64)))
+    fitted = ok & np.isfinite(alpha) & np.isfinite(resid) & (resid >= 0)
+    said = {m.partition(":")[0]: m.partition(":")[2].strip() for m in getattr(refl, "messages", [])}
+    reasons = ["" if fitted[c] else
+               said.get(f"cluster {c}", f"the reflectance fit did not hold ({int(n_samples[c])} usable IR entries); "
+                                       "scan it from more angles")
+               for c in range(k)]
+    return (np.where(fitted, alpha, DEFAULT_ALPHA).astype(np.float32), np.where(fitted, resid, NO_FIT),
+            fitted, reasons)

@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 
 from .brdf_cut import fit_clusters
-from .stage import ReflectanceResult
+from .stage import ReflectanceResult, determined_sigma
 
 
 def leaf_membership(labels: np.ndarray, leaf_of_point: np.ndarray, n_leaves: int, k: int) -> np.ndarray:
@@ -41,17 +41,19 @@ def reassign(result: ReflectanceResult, point_ids: np.ndarray, cluster: int) -> 
     leaf_diffuse = result.leaf_diffuse if len(result.leaf_diffuse) else None
     r = fit_clusters(result.leaf_sums, memb[:, affected], result.fit_config(), leaf_diffuse)
 
-    def put(old: np.ndarray, new: np.ndarray, fill) -> np.ndarray:
-        out = np.concatenate([np.asarray(old), np.full(k - k_old, fill, np.asarray(old).dtype)])
+    def put(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+        # A new cluster (index k_old) is always among the affected, so every slot is set.
+        out = np.zeros(k, np.asarray(old).dtype)
+        out[:k_old] = old
         out[affected] = new.astype(out.dtype)
         return out
 
     ok = r["ok"].astype(bool)
-    messages = [f"cluster {c}: too few IR samples to refit alpha ({int(n)} entries); scan it more"
+    messages = [f"cluster {c}: too few IR samples to refit alpha ({int(n)} entries); scan it from more angles"
                 for c, n, good in zip(affected, r["n_samples"], ok) if not good]
     return dataclasses.replace(
-        result, labels=labels, alpha=put(result.alpha, r["alpha"], np.nan),
-        alpha_sigma=put(result.alpha_sigma, r["alpha_sigma"], np.nan), fit_rms=put(result.fit_rms, r["rms"], np.nan),
-        n_samples=put(result.n_samples, r["n_samples"], 0), fit_ok=put(result.fit_ok, ok, False),
-        rho_s_ir=put(result.rho_s_ir, r["rho_s"], np.nan), diffuse_ir=put(result.diffuse_ir, r["diffuse"], np.nan),
+        result, labels=labels, alpha=put(result.alpha, r["alpha"]),
+        alpha_sigma=put(result.alpha_sigma, determined_sigma(r["alpha_sigma"])), fit_rms=put(result.fit_rms, r["rms"]),
+        n_samples=put(result.n_samples, r["n_samples"]), fit_ok=put(result.fit_ok, ok),
+        rho_s_ir=put(result.rho_s_ir, r["rho_s"]), diffuse_ir=put(result.diffuse_ir, r["diffuse"]),
         messages=messages)

@@ -26,20 +26,25 @@ from ..frames import paired_depth_ir
 from ..geometry.registration import project_visible
 from ..session import Progress, StageContext
 from . import brdf_cut, hbsab
-from .fit import FitConfig
+from .fit import ALPHA_MAX, ALPHA_MIN, FitConfig
 from .fusion import fuse_frame
 
 STAGE = "reflectance"
 DEFAULT_GAMMA = 0.9
 SATURATED = 1023
+# The alpha_sigma of a cluster whose samples do not determine alpha (a singular Gauss-Newton
+# matrix, e.g. no usable entry): the width of alpha's whole admissible range, i.e. nothing
+# is known beyond the range. Such a cluster also has fit_ok False.
+ALPHA_SIGMA_UNDETERMINED = float(ALPHA_MAX - ALPHA_MIN)
 
 
 @dataclass
 class ReflectanceResult:
     """Clusters and Ward roughness (docs/architecture.md), plus the BRDF cut's buffers.
 
-    labels (N,) int32; alpha, alpha_sigma, fit_rms (K,) float32; n_samples (K,) int64;
-    fit_ok (K,) bool; rho_s_ir, diffuse_ir (K,) in the buffers' relative units;
+    labels (N,) int32; alpha, alpha_sigma, fit_rms (K,) float32, all finite (an undetermined
+    sigma is ALPHA_SIGMA_UNDETERMINED); n_samples (K,) int64; fit_ok (K,) bool (False: alpha
+    is not a measurement, see ``messages``); rho_s_ir, diffuse_ir (K,) in the buffers' relative units;
     leaf_sums (L, res^2, NCH) float32, leaf_of_point (N,) int32 and leaf_diffuse (L,) the
     diffuse level taken out of each leaf before pooling ((0,): none) (for :mod:`.refine`);
     the settings the fit used (res, bistatic, diffuse, w_min, percentile) and the IR
@@ -206,19 +211,34 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
         yield Progress(STAGE, 1.0, msg, warnings=[msg])
         return None
     clusters = snapshot(restart=True)
-    for msg in clusters.messages:
+    messages = list(clusters.messages) + unfitted_messages(clusters.ok, clusters.n_samples, clusters.messages)
+    for msg in messages:
         ctx.warn(msg)
     yield Progress(STAGE, 1.0, _summary(clusters, n_frames),
                    preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist()},
-                   warnings=list(clusters.messages))
+                   warnings=messages)
     return ReflectanceResult(
-        labels=clusters.labels.astype(np.int32), alpha=clusters.alpha, alpha_sigma=clusters.alpha_sigma,
+        labels=clusters.labels.astype(np.int32), alpha=clusters.alpha,
+        alpha_sigma=determined_sigma(clusters.alpha_sigma),
         fit_rms=clusters.rms, n_samples=clusters.n_samples, fit_ok=clusters.ok, rho_s_ir=clusters.rho_s,
         diffuse_ir=clusters.diffuse, leaf_sums=np.asarray(leaf_sums), leaf_of_point=tree.leaf_of_point,
         leaf_diffuse=(clusters.leaf_diffuse if clusters.leaf_diffuse is not None else np.zeros(0, np.float32)),
         res=opt.res, bistatic=opt.bistatic, diffuse=opt.diffuse, w_min=opt.w_min,
         percentile=fit_cfg.percentile, gamma=gamma, background=float(bg), n_frames=n_frames,
-        messages=list(clusters.messages) + sorted(warned))
+        messages=messages + sorted(warned))
+
+
+def determined_sigma(alpha_sigma: np.ndarray) -> np.ndarray:
+    """alpha_sigma (K,) with each undetermined (non-finite) value set to ALPHA_SIGMA_UNDETERMINED."""
+    s = np.asarray(alpha_sigma, np.float32)
+    return np.where(np.isfinite(s), s, np.float32(ALPHA_SIGMA_UNDETERMINED)).astype(np.float32)
+
+
+def unfitted_messages(ok: np.ndarray, n_samples: np.ndarray, have: list[str]) -> list[str]:
+    """A message for each cluster without a holding fit that ``have`` does not name yet."""
+    return [f"cluster {j}: too few IR samples to fit alpha ({int(n_samples[j])} usable entries): "
+            "its roughness is undetermined; scan it from more angles"
+            for j in np.flatnonzero(~np.asarray(ok, bool)) if not any(m.startswith(f"cluster {j}:") for m in have)]
 
 
 def _summary(cl: brdf_cut.Clusters, n_frames: int) -> str:
