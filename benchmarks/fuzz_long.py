@@ -3,6 +3,7 @@ and the randomised virtual sessions at full count.
 
     .venv/bin/python benchmarks/fuzz_long.py --scale 40          # fuzz targets, 40x the CI examples
     .venv/bin/python benchmarks/fuzz_long.py --scale 40 --sessions 30
+    nice -n 10 .venv/bin/python benchmarks/fuzz_long.py --no-fuzz --sessions 30 --until 04:30
 
 Prints, per target, the inputs tried and whether it crashed (with hypothesis' falsifying
 example), then the totals. Exit code 1 when any target crashed.
@@ -76,9 +77,29 @@ def run_fuzz(only: str | None) -> tuple[int, list[str]]:
     return sum(counts.values()), crashed
 
 
-def run_sessions(n: int) -> list[str]:
+def run_sessions(n: int, stop_at: float | None) -> tuple[int, list[str]]:
+    """Sessions run and their problems."""
     mod = _load(REPO / "tests" / "test_reliability_numeric.py")
-    return mod.run_random_sessions(n, log=lambda m: print(m, flush=True))
+    done = Counter()
+
+    def log(m: str) -> None:
+        done["run"] += m.startswith("session ")
+        print(m, flush=True)
+    problems = mod.run_random_sessions(n, log=log, stop_at=stop_at)
+    return done["run"], problems
+
+
+def _deadline(hhmm: str | None) -> float | None:
+    """The next HH:MM (UTC) as an epoch time."""
+    if hhmm is None:
+        return None
+    h, _, m = hhmm.partition(":")
+    if not (h.isdigit() and m.isdigit() and int(h) < 24 and int(m) < 60):
+        raise ValueError(f"--until {hhmm!r}: expected HH:MM (UTC)")
+    now = time.time()
+    day = now - now % 86400
+    t = day + int(h) * 3600 + int(m) * 60
+    return t if t > now else t + 86400
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,7 +108,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default=None, help="run only the targets whose name contains this")
     ap.add_argument("--sessions", type=int, default=0, help="also run this many randomised virtual sessions")
     ap.add_argument("--no-fuzz", action="store_true", help="skip the fuzz targets")
+    ap.add_argument("--until", default=None, metavar="HH:MM",
+                    help="start no session after this UTC time (the run reports how many it ran)")
     args = ap.parse_args(argv)
+    try:
+        stop_at = _deadline(args.until)
+    except ValueError as e:
+        ap.error(str(e))
     if args.scale < 1:
         ap.error(f"--scale must be at least 1, got {args.scale}")
     os.environ["APPFUSION_FUZZ_SCALE"] = str(args.scale)
@@ -100,8 +127,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fuzz: {total} inputs tried in {time.perf_counter() - t0:.0f} s, "
               f"{len(failed)} crashed{': ' + ', '.join(failed) if failed else ''}", flush=True)
     if args.sessions:
-        problems = run_sessions(args.sessions)
-        print(f"sessions: {args.sessions} run, {len(problems)} with problems", flush=True)
+        t0 = time.perf_counter()
+        n_run, problems = run_sessions(args.sessions, stop_at)
+        print(f"sessions: {n_run} of {args.sessions} run in {time.perf_counter() - t0:.0f} s, "
+              f"{len(problems)} problems ({sum('NaN/inf' in p for p in problems)} non-finite outputs)", flush=True)
         for p in problems:
             print("  " + p)
         failed += problems

@@ -8,11 +8,15 @@ runs the long version (same function, :func:`run_random_sessions`).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import math
 import shutil
 import tempfile
+import time
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -59,13 +63,65 @@ def non_finite(result) -> list[str]:
 
 
 def random_plan(rng: np.random.Generator, short: bool) -> dict:
+    """A session: preset (shape), seed (trajectory, speckle, materials), total frame count
+    (8-12 are very short scans: a few frames per phase), phases left out, clusters wanted
+    and a noise factor for the depth, IR and RGB sensors."""
     from appfusion.core.simulate.session import PRESETS
 
     presets = [p for p in PRESETS if p != "white-sheet"]
     drop = [p for p in ("environment", "reflectance", "albedo") if rng.random() < 0.25]
     return {"preset": str(rng.choice(presets)), "seed": int(rng.integers(0, 2**31)),
-            "frames": int(rng.choice([10, 14, 20] if short else [10, 16, 24, 40, 60])), "drop": drop,
-            "clusters": int(rng.integers(1, 5))}
+            "frames": int(rng.choice([8, 12, 16] if short else [8, 12, 16, 24, 32])), "drop": drop,
+            "clusters": int(rng.integers(1, 5)), "noise": round(float(np.exp(rng.uniform(np.log(0.5), np.log(3.0)))), 2)}
+
+
+def random_materials(material, rng: np.random.Generator):
+    """The preset's material with each cluster's Ward alpha, rho_s (one in five Lambertian) and
+    the diffuse albedo's level drawn at random."""
+    from appfusion.core.simulate.materials import Cluster, Material
+
+    clusters = []
+    for c in material.clusters:
+        rs = 0.0 if rng.random() < 0.2 else float(rng.uniform(0.03, 0.35))
+        tint = rng.uniform(0.7, 1.0, 3) * rs
+        clusters.append(Cluster(c.name, round(float(np.exp(rng.uniform(np.log(0.03), np.log(0.6)))), 3),
+                                tuple(float(x) for x in tint), rs))
+    scale = float(rng.uniform(0.3, 1.3))
+    return Material(np.clip(material.rho_d * scale, 0.0, 1.0), np.clip(material.rho_d_ir * scale, 0.0, 1.0),
+                    material.cluster, clusters)
+
+
+@contextlib.contextmanager
+def randomised_simulator(plan: dict):
+    """While open, the virtual Kinect builds ``plan``'s preset with random materials (written
+    into plan["materials"] as (alpha, rho_s_ir) per cluster) and sensors whose noise is
+    plan["noise"] times the default."""
+    from appfusion.core.simulate import presets
+    from appfusion.core.simulate import session as sim
+
+    rng = np.random.default_rng([plan["seed"], 17])
+    base_get, k = presets.get, float(plan["noise"])
+
+    def get(name):
+        pr = base_get(name)
+        build = pr.build_object
+
+        def build_random(mesh_dir):
+            obj = build(mesh_dir)
+            if obj is not None:
+                obj.material = random_materials(obj.material, rng)
+                plan["materials"] = [(c.alpha, round(c.rho_s_ir, 3)) for c in obj.material.clusters]
+            return obj
+        return dataclasses.replace(pr, build_object=build_random)
+
+    d, i, r = sim.DepthModel(), sim.IRModel(), sim.RGBModel()
+    with mock.patch.object(presets, "get", get), \
+            mock.patch.object(sim, "DepthModel", functools.partial(sim.DepthModel, sigma_1m_m=d.sigma_1m_m * k)), \
+            mock.patch.object(sim, "IRModel", functools.partial(sim.IRModel, read_sigma=i.read_sigma * k,
+                                                                shot_factor=i.shot_factor * k)), \
+            mock.patch.object(sim, "RGBModel", functools.partial(sim.RGBModel, read_sigma=r.read_sigma * k,
+                                                                 shot_factor=r.shot_factor * k)):
+        yield
 
 
 def run_session(plan: dict, work: Path) -> list[str]:
@@ -75,8 +131,10 @@ def run_session(plan: dict, work: Path) -> list[str]:
     from appfusion.core.simulate.session import simulate_recording
 
     name = f"{plan['preset']} seed={plan['seed']} frames={plan['frames']} without={plan['drop']}"
-    rec = simulate_recording(plan["preset"], work / "s.afrec", seed=plan["seed"], frames=plan["frames"],
-                             overwrite=True)
+    with randomised_simulator(plan):
+        rec = simulate_recording(plan["preset"], work / "s.afrec", seed=plan["seed"], frames=plan["frames"],
+                                 overwrite=True)
+    name += f" noise={plan['noise']} materials={plan.get('materials')}"
     src = WithoutPhases(RecordingSource(rec), plan["drop"])
     settings = Settings(n_points=1000, n_clusters=plan["clusters"], texture_size=256, seed=plan["seed"] % 1000,
                         options={"finalize": {"output_dir": str(work / "asset")}})
@@ -110,17 +168,24 @@ def run_session(plan: dict, work: Path) -> list[str]:
     return problems
 
 
-def run_random_sessions(n: int, seed: int = 2024, short: bool = False, log=print) -> list[str]:
+def run_random_sessions(n: int, seed: int = 2024, short: bool = False, log=print,
+                        stop_at: float | None = None) -> list[str]:
+    """Run ``n`` random sessions (or those that start before the epoch time ``stop_at``);
+    returns their problems."""
     rng = np.random.default_rng(seed)
     problems = []
     for k in range(n):
         plan = random_plan(rng, short)
+        if stop_at is not None and time.time() >= stop_at:
+            log(f"stopped before session {k + 1}/{n}: past the deadline")
+            break
         work = Path(tempfile.mkdtemp(prefix="appfusion-numeric-"))
+        t0 = time.perf_counter()
         try:
             got = run_session(plan, work)
         finally:
             shutil.rmtree(work, ignore_errors=True)
-        log(f"session {k + 1}/{n}: {plan} -> {'ok' if not got else got}")
+        log(f"session {k + 1}/{n} ({time.perf_counter() - t0:.0f} s): {plan} -> {'ok' if not got else got}")
         problems += got
     return problems
 
