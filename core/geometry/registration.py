@@ -80,18 +80,20 @@ def project_visible(points_board: np.ndarray, normals_board: np.ndarray, T_board
     h, w = int(shape[0]), int(shape[1])
     R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
     # Board -> camera: p_cam = R^T (p - t), kept as rows (x, y, z) of (3, N) so that every
-    # later step works on contiguous vectors.
-    pc = R.T @ (P - t).T
-    nc = R.T @ Nrm.T
+    # later step works on contiguous vectors. The operands are made C-contiguous: numpy
+    # hands a transposed view to its slow generic loop instead of BLAS (10x here).
+    pc = R.T @ np.ascontiguousarray((P - t).T)
+    nc = R.T @ np.ascontiguousarray(Nrm.T)
     # Facing test: cos of the normal with the unit direction from the point to the camera,
     # -n.p / |p| > min_cos, written without a division.
     ndotp = -(nc[0] * pc[0] + nc[1] * pc[1] + nc[2] * pc[2])
     facing = ndotp > 0 if min_cos == 0 else ndotp > min_cos * np.sqrt((pc * pc).sum(0))
     keep = np.flatnonzero((pc[2] > 1e-6) & facing)
-    pk = pc[:, keep]
+    pk = pc.take(keep, axis=1)
     col, row = _project(pk[0], pk[1], pk[2], K)
     inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    keep, col, row, pk = keep[inside], col[inside], row[inside], pk[:, inside]
+    sel = np.flatnonzero(inside)
+    keep, col, row, pk = keep[sel], col[sel], row[sel], pk.take(sel, axis=1)
     zk = pk[2]
 
     if depth_m is not None:
