@@ -4,9 +4,17 @@
     S(n, wo; a) = sum_e L_e f_ward(a; w_e, wo) max(n.w_e, 0) dw_e
 
 with the lobe written in world terms: cos_i = n.w, cos_o = n.wo and
-cos_h = n.(w + wo) / |w + wo| = (cos_i + cos_o) / sqrt(2 + 2 w.wo), so each chunk of
-queries costs two (c, T) matrix products and element-wise work, never a (c, T, 3) array.
-Cost: M * T lobe evaluations (T = 2 * 128^2 = 32768), about 1 s per 10^3 queries on 2 cores.
+cos_h = n.(w + wo) / |w + wo| = (cos_i + cos_o) / |w + wo|. Then
+
+    f_ward cos_i = exp((1 - |w + wo|^2 / (cos_i + cos_o)^2) / a^2) sqrt(cos_i)
+                   / (4 pi a^2 sqrt(cos_o)),
+
+:func:`..brdf.ward.ward_lobe_h` with tan^2 = 1 / cos_h^2 - 1 and the cos_i under the
+root cancelled, so a (query, texel) pair costs one exp, one division and one square
+root. Queries go in chunks of CHUNK rows (a chunk's (CHUNK, T) temporaries stay in
+cache); the cosines are element-wise products with the texel directions' rows (XLA's
+dot is slow for an inner size of 3) and only the final sum over texels is a matrix
+product. Cost: M * T lobe evaluations, about 1 ns each on one core.
 """
 from __future__ import annotations
 
@@ -17,41 +25,72 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..brdf.ward import ward_lobe_h
 from .environment import EnvTexels, env_texels
 
 CHUNK = 128
 
 
-def _chunked(fn, args: tuple, m: int) -> jnp.ndarray:
-    """Apply fn to CHUNK-row slices of args (each (m, ...)), padding m up to a multiple."""
-    pad = (-m) % CHUNK
-    args = tuple(jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1)) for a in args)
-    out = jax.lax.map(lambda a: fn(*a), tuple(a.reshape((-1, CHUNK) + a.shape[1:]) for a in args))
-    return out.reshape((-1,) + out.shape[2:])[:m]
+def chunked(fn, args: tuple, start=0, stop=None) -> jnp.ndarray:
+    """fn over CHUNK-row slices of args (each (m, ...), m a multiple of CHUNK) -> (m, ...).
+
+    Only the chunks that hold rows start..stop-1 are computed (start, stop may be traced
+    values, so one compiled shape serves any count); every other row of the result is 0.
+    """
+    m = args[0].shape[0]
+    if m % CHUNK:
+        raise ValueError(f"chunked: {m} rows is not a multiple of CHUNK={CHUNK}")
+    stop = m if stop is None else stop
+    rows = jnp.arange(CHUNK)
+
+    def body(k, out):
+        a = k * CHUNK
+        got = fn(*(jax.lax.dynamic_slice_in_dim(x, a, CHUNK) for x in args))
+        inside = ((rows + a >= start) & (rows + a < stop)).reshape((CHUNK,) + (1,) * (got.ndim - 1))
+        return jax.lax.dynamic_update_slice_in_dim(out, jnp.where(inside, got, 0.0), a, 0)
+
+    shape = jax.eval_shape(fn, *(jax.ShapeDtypeStruct((CHUNK,) + x.shape[1:], x.dtype) for x in args))
+    out = jnp.zeros((m,) + shape.shape[1:], shape.dtype)
+    return jax.lax.fori_loop(start // CHUNK, (stop + CHUNK - 1) // CHUNK, body, out)
+
+
+def _pad_rows(args: tuple) -> tuple:
+    pad = (-args[0].shape[0]) % CHUNK
+    return tuple(jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1)) for a in args)
+
+
+def _cosines(dirs_t: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
+    """v (c, 3) against texel directions given as rows dirs_t (3, T) -> (c, T)."""
+    return v[:, 0:1] * dirs_t[0] + v[:, 1:2] * dirs_t[1] + v[:, 2:3] * dirs_t[2]
+
+
+def specular_chunk(dirs_t: jnp.ndarray, l_dw: jnp.ndarray, n: jnp.ndarray, wo: jnp.ndarray,
+                   alpha: jnp.ndarray) -> jnp.ndarray:
+    """S for c queries n, wo (c, 3), alpha (c,), texel directions dirs_t (3, T), L*dw (T, C) -> (c, C)."""
+    ci = _cosines(dirs_t, n)
+    co = (n * wo).sum(-1, keepdims=True)
+    # |w + wo|^2 as a sum of squares: 2 + 2 w.wo cancels catastrophically near the mirror
+    # direction of a grazing view, where the lobe lies.
+    hh = sum((dirs_t[k] + wo[:, k:k + 1]) ** 2 for k in range(3))
+    inv_a2 = (1.0 / (alpha * alpha))[:, None]
+    lobe = jnp.exp(inv_a2 - inv_a2 * jnp.maximum(hh, 1e-12) / (ci + co) ** 2)
+    w = jnp.where(ci > 0, lobe * jnp.sqrt(jnp.maximum(ci, 0.0)), 0.0)
+    scale = inv_a2 / (4.0 * jnp.pi) * jax.lax.rsqrt(jnp.maximum(co, 1e-12))
+    return jnp.where(co > 0, (w @ l_dw) * scale, 0.0)
 
 
 @jax.jit
 def diffuse_sum(dirs: jnp.ndarray, l_dw: jnp.ndarray, n: jnp.ndarray) -> jnp.ndarray:
     """D for normals n (M, 3), given texel dirs (T, 3) and L*dw (T, C) -> (M, C)."""
     def one(nc):
-        return jnp.maximum(nc @ dirs.T, 0.0) @ l_dw / jnp.pi
-    return _chunked(one, (n,), n.shape[0])
+        return jnp.maximum(_cosines(dirs.T, nc), 0.0) @ l_dw / jnp.pi
+    return chunked(one, _pad_rows((n,)))[:n.shape[0]]
 
 
 @jax.jit
 def specular_sum(dirs: jnp.ndarray, l_dw: jnp.ndarray, n: jnp.ndarray, wo: jnp.ndarray,
                  alpha: jnp.ndarray) -> jnp.ndarray:
     """S for n, wo (M, 3) unit and alpha (M,), given dirs (T, 3) and L*dw (T, C) -> (M, C)."""
-    def one(nc, oc, ac):
-        ci = nc @ dirs.T
-        co = (nc * oc).sum(-1, keepdims=True)
-        cio = oc @ dirs.T
-        ch = (ci + co) * jax.lax.rsqrt(jnp.maximum(2.0 + 2.0 * cio, 1e-12))
-        f = ward_lobe_h(ac[:, None], ch, ci * co)
-        w = jnp.where((ci > 0) & (co > 0), f * ci, 0.0)
-        return w @ l_dw
-    return _chunked(one, (n, wo, alpha), n.shape[0])
+    return chunked(partial(specular_chunk, dirs.T, l_dw), _pad_rows((n, wo, alpha)))[:n.shape[0]]
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ is anisotropic and clipped by the surface's horizon there); see docs/appearance.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +32,7 @@ import numpy as np
 from ..sphere_map import hemi_texel_solid_angles
 from .environment import EnvTexels, env_texels
 from .diffuse_table import diffuse_table, read_diffuse
-from .exact import specular_sum
+from .exact import chunked, specular_chunk, specular_sum
 from .sphere_lookup import bilinear_flat, pad_squares, tangent_frames
 
 N_RINGS = 4
@@ -111,9 +112,8 @@ def _interp(table: jnp.ndarray, co: jnp.ndarray) -> jnp.ndarray:
     return a + (b - a) * f
 
 
-@jax.jit
-def _specular(flat, res, off, samples, alphas, albedo, n, wo, cluster):
-    m = n.shape[0]
+def _sampled(flat, res, off, samples, alphas, albedo, n, wo, cluster):
+    """S by filtered importance sampling for n, wo (c, 3), cluster (c,) -> (c, 3)."""
     co = (n * wo).sum(-1)
     # Frame (e1, e2, n) with e1 along wo's tangential part: the lattice then turns with
     # the plane of incidence, so S is smooth in wo. Straight-on views fall back to any tangent.
@@ -146,6 +146,22 @@ def _specular(flat, res, off, samples, alphas, albedo, n, wo, cluster):
     return jnp.where((co > 0)[:, None], s * _interp(albedo[cluster], co)[:, None], 0.0)
 
 
+@jax.jit
+def _specular(flat, res, off, samples, alphas, albedo, coarse_dirs, coarse_l_dw, n, wo, cluster,
+              n_broad, n_rows):
+    """S for rows sorted broad lobes first: rows < n_broad by the exact sum over the coarse
+    level (coarse_dirs (T, 3), coarse_l_dw (T, 3)), rows n_broad..n_rows-1 sampled, the rest 0.
+
+    n, wo (M, 3), cluster (M,), M a multiple of CHUNK; the counts are traced, so one
+    compiled shape serves every split and each path runs only over its own chunks.
+    """
+    coarse = chunked(partial(specular_chunk, coarse_dirs.T, coarse_l_dw), (n, wo, alphas[cluster]),
+                     0, n_broad)
+    sampled = chunked(partial(_sampled, flat, res, off, samples, alphas, albedo), (n, wo, cluster),
+                      n_broad, n_rows)
+    return coarse + sampled
+
+
 @dataclass(frozen=True)
 class FastIntegrator:
     d_table: jnp.ndarray    # padded D over normals, see diffuse_table
@@ -168,35 +184,25 @@ class FastIntegrator:
         return read_diffuse(self.d_table, jnp.asarray(n, jnp.float32))
 
     def specular(self, n: jnp.ndarray, wo: jnp.ndarray, cluster: jnp.ndarray) -> jnp.ndarray:
-        """S(n, wo; alpha[cluster]) for (M, 3), (M, 3), (M,) int -> (M, 3); 0 where n.wo <= 0."""
+        """S(n, wo; alpha[cluster]) for (M, 3), (M, 3), (M,) int -> (M, 3); 0 where n.wo <= 0.
+
+        Rows are padded to a power of two (>= 256, few compiled shapes) after sorting the
+        broad lobes first; the pad rows are never computed.
+        """
         n, wo = np.asarray(n, np.float32), np.asarray(wo, np.float32)
         cluster = np.asarray(cluster, np.int32)
+        m = len(n)
         broad = np.asarray(self.alphas)[cluster] >= COARSE_MIN_ALPHA
-        out = np.zeros((len(n), 3), np.float32)
-        l_dw = self.coarse.radiance * self.coarse.d_omega[:, None]
-
-        def coarse(nn, ww, cc):
-            return specular_sum(self.coarse.dirs, l_dw, nn, ww, self.alphas[cc])
-
-        def sampled(nn, ww, cc):
-            return _specular(self.flat, self.res, self.off, self.samples, self.alphas, self.albedo, nn, ww, cc)
-
-        for sel, fn in ((broad, coarse), (~broad, sampled)):
-            if sel.any():
-                out[sel] = _padded(fn, n[sel], wo[sel], cluster[sel])
+        order = np.argsort(~broad, kind="stable")
+        cap = max(256, 1 << max(m - 1, 0).bit_length())
+        pad = ((0, cap - m), (0, 0))
+        c = self.coarse
+        got = _specular(self.flat, self.res, self.off, self.samples, self.alphas, self.albedo,
+                        c.dirs, c.radiance * c.d_omega[:, None], np.pad(n[order], pad),
+                        np.pad(wo[order], pad), np.pad(cluster[order], (0, cap - m)), int(broad.sum()), m)
+        out = np.empty((m, 3), np.float32)
+        out[order] = np.asarray(got)[:m]
         return jnp.asarray(out)
-
-
-
-def _padded(fn, n: np.ndarray, wo: np.ndarray, cluster: np.ndarray) -> np.ndarray:
-    """fn on M queries padded to the next power of two (>= 256): few compiled shapes."""
-    m = len(n)
-    cap = max(256, 1 << (m - 1).bit_length())
-    pad = ((0, cap - m), (0, 0))
-    nn = np.pad(n, pad)
-    nn[m:, 2] = 1.0
-    out = fn(jnp.asarray(nn), jnp.asarray(np.pad(wo, pad)), jnp.asarray(np.pad(cluster, (0, cap - m))))
-    return np.asarray(out)[:m]
 
 
 def _coarse(env_squares: np.ndarray) -> EnvTexels:
