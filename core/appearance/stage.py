@@ -58,12 +58,20 @@ def _pairs(ctx: StageContext, start: int):
             depth = None
 
 
-def _linear_rgb(fr, meta: dict) -> np.ndarray:
-    rgb = demosaic_grbg(fr.data) if fr.data.ndim == 2 else fr.data
-    x = rgb.astype(np.float32) / 255.0
+def linear_lut(meta: dict) -> np.ndarray:
+    """(256,) float32: the linear value in [0, 1] of each 8-bit code, per ``rgb.transfer``.
+
+    Frames are converted by look-up at the registered pixels only, not as whole images.
+    """
+    x = np.arange(256, dtype=np.float32) / 255.0
     if meta["rgb"].get("transfer", "linear") == "srgb":
         x = np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
     return x
+
+
+def _rgb8(fr) -> np.ndarray:
+    """The frame as (H, W, 3) uint8 RGB (a GRBG mosaic is demosaiced)."""
+    return demosaic_grbg(fr.data) if fr.data.ndim == 2 else np.asarray(fr.data)
 
 
 class _Frames:
@@ -80,6 +88,7 @@ class _Frames:
         self.P = np.asarray(geo.points_board, np.float32)
         self.N = np.asarray(geo.normals_board, np.float32)
         self.min_cos = min_cos
+        self.lut = linear_lut(meta)
 
     def samples(self, depth_fr, rgb_fr):
         """-> (idx (M,), L (M, 3) calibrated, wo (M, 3), counts dict) or None when the pose is unknown."""
@@ -87,19 +96,20 @@ class _Frames:
         if T_bd is None:
             return None
         T_br = T_bd @ self.T_depth_rgb
-        rgb = _linear_rgb(rgb_fr, self.meta)
+        rgb8 = _rgb8(rgb_fr)
         depth_m = depth_to_metres(depth_fr.data, self.meta["depth"])
         idx, pix = project_visible(self.P, self.N, T_br, self.K_rgb, self.shape, depth_m=depth_m,
                                    K_depth=self.K_depth, T_cam_depth=self.T_rgb_depth, min_cos=self.min_cos)
-        L = rgb[pix[:, 1], pix[:, 0]]
-        white = white_reference(rgb, T_br, self.K_rgb, self.meta["markers"])
+        L = self.lut[rgb8.reshape(-1, 3)[pix[:, 1] * rgb8.shape[1] + pix[:, 0]]]
+        white = white_reference(rgb8, self.lut, T_br, self.K_rgb, self.meta["markers"])
         if white is None:
             return idx[:0], L[:0], L[:0], {"no_reference": len(idx), "saturated": 0}
-        sat = L.max(1) >= SATURATED
-        idx, L = idx[~sat], L[~sat] / white
+        ok = np.flatnonzero(L.max(1) < SATURATED)
+        n_sat = len(idx) - len(ok)
+        idx, L = idx[ok], L[ok] / white
         wo = T_br[:3, 3].astype(np.float32) - self.P[idx]
         wo /= np.linalg.norm(wo, axis=1, keepdims=True)
-        return idx, L, wo, {"no_reference": 0, "saturated": int(sat.sum())}
+        return idx, L, wo, {"no_reference": 0, "saturated": n_sat}
 
 
 def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | None]:

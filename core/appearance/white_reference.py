@@ -11,9 +11,11 @@ import numpy as np
 SATURATED = 250 / 255
 
 
-def white_reference(rgb: np.ndarray, T_board_cam: np.ndarray, K: np.ndarray, markers: dict) -> np.ndarray | None:
-    """rgb (H, W, 3) linear in [0, 1] -> reference white (3,), or None when no circle is seen."""
-    h, w = rgb.shape[:2]
+def white_reference(rgb8: np.ndarray, lut: np.ndarray, T_board_cam: np.ndarray, K: np.ndarray,
+                    markers: dict) -> np.ndarray | None:
+    """rgb8 (H, W, 3) uint8 codes, lut (256,) their linear values in [0, 1] -> reference
+    white (3,) linear, or None when no circle is seen."""
+    h, w = rgb8.shape[:2]
     c = np.asarray(markers["centers_m"], np.float64)
     P = np.concatenate([c, np.zeros((len(c), 1))], 1)
     T = np.asarray(T_board_cam, np.float64)
@@ -28,7 +30,7 @@ def white_reference(rgb: np.ndarray, T_board_cam: np.ndarray, K: np.ndarray, mar
         if not (r <= u < w - r and r <= v < h - r) or r < 1.0:
             continue
         i0, i1, j0, j1 = int(v - r), int(v + r) + 1, int(u - r), int(u + r) + 1
-        patch = rgb[i0:i1, j0:j1]
+        patch = lut[rgb8[i0:i1, j0:j1]]
         yy, xx = np.mgrid[i0:i1, j0:j1]
         disk = (yy - v) ** 2 + (xx - u) ** 2 <= r * r
         ok = disk & (patch.max(-1) < SATURATED)
