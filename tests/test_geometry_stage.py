@@ -9,10 +9,10 @@ from appfusion.core.geometry.depth_scale import depth_metres_checked
 from appfusion.core.session import Session, Settings
 from conftest import shared_path
 from test_geometry_scene import (Scene, SceneSource, bunny_vertices_faces, depth_mm, meta, orbit, render_depth,
-                                 render_ir)
+                                 render_ir, sphere_vertices_faces)
 
 
-def _session(offset=(0.0, 0.0), with_ir=True, n=16):
+def _session(offset=(0.0, 0.0), with_ir=True, n=16, ir_every=1):
     v, f = bunny_vertices_faces(shared_path("data", "meshes"))
     v = v + [offset[0], offset[1], 0]
     sc = Scene(meshes=[(v, f, (0.6, 0.6, 0.6))]).build()
@@ -21,7 +21,7 @@ def _session(offset=(0.0, 0.0), with_ir=True, n=16):
     shots = []
     for k, T in enumerate(poses):
         imgs = {"depth": depth_mm(render_depth(sc, T, 0.002, rng))}
-        if with_ir and k == 0:
+        if with_ir and k % ir_every == 0:
             imgs["ir"] = render_ir(sc, T)
         shots.append(("geometry", k / 30, imgs))
     src = SceneSource(meta(), shots)
@@ -31,11 +31,12 @@ def _session(offset=(0.0, 0.0), with_ir=True, n=16):
 
 
 def test_stage_fuses_in_the_board_frame():
+    # The circles are seen with every depth frame (depth and IR stream together).
     s, poses, v = _session()
     r = s.results["geometry"]
     assert r.board_found and len(r.lost_frame_ids) == 0 and len(r.frame_ids) == len(poses)
     err = np.linalg.norm(r.T_board_depth[:, :3, 3] - poses[:, :3, 3], axis=1)
-    assert err.max() < 0.01, err
+    assert err.max() < 0.004, err
     assert r.points_board.shape == (5000, 3) and r.normals_board.dtype == np.float32
     # Everything lies in the box, above the board, and on the bunny.
     assert (np.abs(r.points_board[:, :2]) <= 0.125).all() and (r.points_board[:, 2] > 0.004).all()
@@ -46,6 +47,23 @@ def test_stage_fuses_in_the_board_frame():
     rc.add_triangles(v.astype(np.float32), f.astype(np.uint32))
     d = rc.compute_distance(o3c.Tensor(r.points_board)).numpy()
     assert np.median(d) < 0.002, np.median(d)
+
+
+def test_circles_hold_the_turn_about_a_ball_that_depth_cannot_see():
+    # A ball on a plane looks the same from every azimuth: depth-only ICP leaves the
+    # camera's orbit about the ball's axis free. The circles seen with each frame fix it.
+    v, f = sphere_vertices_faces((0.0, 0.0, 0.07), 0.07)
+    sc = Scene(meshes=[(v, f, (0.6, 0.6, 0.6))]).build()
+    poses = orbit(90, 0.6, 40, target=(0, 0, 0.07))[:20]   # 4 degrees a frame, 76 in all
+    rng = np.random.default_rng(1)
+    shots = [("geometry", k / 30, {"depth": depth_mm(render_depth(sc, T, 0.002, rng)), "ir": render_ir(sc, T)})
+             for k, T in enumerate(poses)]
+    s = Session(SceneSource(meta(), shots), Settings(n_points=2000, options={"geometry": {"voxel_m": 0.004}}))
+    list(s.run_stage("geometry"))
+    r = s.results["geometry"]
+    assert r.board_found and len(r.frame_ids) == len(poses)
+    err = np.linalg.norm(r.T_board_depth[:, :3, 3] - poses[:, :3, 3], axis=1)
+    assert err.max() < 0.004, err
 
 
 def test_no_markers_keeps_camera_frame_geometry_with_a_warning():

@@ -5,7 +5,9 @@ frame-to-model: the model is ray-cast from the last pose, and the frame is align
 that prediction by projective point-to-plane ICP over a depth pyramid (``icp.py``). A frame whose alignment is singular, fits
 too few pixels, leaves a large residual or jumps implausibly far counts as lost: it is
 not integrated, and the next frames are tried again from the last good pose (or from a
-pose the caller supplies, e.g. from the markers) until tracking locks on again.
+pose the caller supplies, e.g. from the markers) until tracking locks on again. Circles
+seen in the same instant can be passed as ray anchors (``icp.py``), which hold the
+motions depth cannot see.
 
 Poses are ``T_world_cam`` (camera coordinates -> world); open3d wants the inverse, its
 "extrinsic". The world is whatever frame the first pose is given in (the board frame
@@ -41,6 +43,9 @@ class FusionParams:
     max_step_m: float = 0.10           # lost if one frame moves farther than this ...
     max_step_deg: float = 20.0         # ... or turns more than this
     weight_threshold: float = 3.0      # observations a voxel needs to be ray-cast / extracted
+    anchor_share: float = 0.1          # the circle anchors' weight, as a share of the depth term's
+    max_anchor_m: float = 0.01         # an anchor farther than this from its ray after alignment is dropped
+    board_frames: int = 20             # board poses averaged into the board frame (one frame's is ~1-3 mm off)
 
 
 @dataclass
@@ -50,6 +55,28 @@ class TrackResult:
     fitness: float
     rmse_m: float
     reason: str = ""
+    anchor_m: np.ndarray | None = None  # (A,) each anchor's distance to its ray after alignment
+
+
+@dataclass
+class RayAnchors:
+    """Points known in the world seen as rays from the camera (the circle centres).
+
+    origin_cam, dir_cam: (A, 3) ray origins and unit directions in the depth camera's
+    coordinates; point_world: (A, 3) the points in world coordinates; label: (A,) which
+    layout circle each is.
+    """
+
+    origin_cam: np.ndarray
+    dir_cam: np.ndarray
+    point_world: np.ndarray
+    label: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def subset(self, keep: np.ndarray) -> "RayAnchors":
+        return RayAnchors(self.origin_cam[keep], self.dir_cam[keep], self.point_world[keep], self.label[keep])
 
 
 def _rotation_deg(R: np.ndarray) -> float:
@@ -121,17 +148,23 @@ class KinectFusion:
 
     # ------------------------------------------------------------ tracking
 
-    def track(self, depth_m: np.ndarray, T_guess: np.ndarray | None = None) -> TrackResult:
+    def predicted_pose(self) -> np.ndarray:
+        """T_world_cam (4, 4) expected for the next frame: the last pose moved on by the last motion."""
+        return self.T_world_cam @ self._velocity
+
+    def track(self, depth_m: np.ndarray, T_guess: np.ndarray | None = None,
+              anchors: RayAnchors | None = None) -> TrackResult:
         """Align a depth frame (H, W) float32 metres to the model, starting from ``T_guess``
         or else from the last pose moved on by the last frame's motion (a hand-held sweep
-        is smooth), falling back to the last pose itself. Updates the pose only on success."""
+        is smooth), falling back to the last pose itself. Updates the pose only on success.
+        ``anchors`` (circle rays of the same instant) join the alignment."""
         d = self._check_depth(depth_m)
         if T_guess is not None:
-            res = self._track_from(d, np.asarray(T_guess, np.float64))
+            res = self._track_from(d, np.asarray(T_guess, np.float64), anchors)
         else:
-            res = self._track_from(d, self.T_world_cam @ self._velocity)
+            res = self._track_from(d, self.predicted_pose(), anchors)
             if not res.ok and not np.allclose(self._velocity, np.eye(4)):
-                res = self._track_from(d, self.T_world_cam)
+                res = self._track_from(d, self.T_world_cam, anchors)
         if res.ok:
             self._velocity = np.linalg.inv(self.T_world_cam) @ res.T_world_cam if T_guess is None else np.eye(4)
             self.T_world_cam = res.T_world_cam.copy()
@@ -143,9 +176,19 @@ class KinectFusion:
         """Align from ``T_guess`` without changing the tracker's state (to compare starts)."""
         return self._track_from(self._check_depth(depth_m), np.asarray(T_guess, np.float64))
 
-    def _track_from(self, d: np.ndarray, T_prev: np.ndarray) -> TrackResult:
+    def _track_from(self, d: np.ndarray, T_prev: np.ndarray, anchors: RayAnchors | None = None) -> TrackResult:
         if self.n_integrated == 0:
             return TrackResult(True, T_prev.copy(), 1.0, 0.0)
+        res = self._align(d, T_prev, anchors)
+        if anchors is not None and len(anchors) and res.anchor_m is not None:
+            # A circle matched to the wrong blob pulls against the rest: align again without it.
+            bad = ~(res.anchor_m <= self.p.max_anchor_m)
+            if bad.any():
+                keep = ~bad
+                res = self._align(d, T_prev, anchors.subset(keep) if keep.any() else None)
+        return res
+
+    def _align(self, d: np.ndarray, T_prev: np.ndarray, anchors: RayAnchors | None) -> TrackResult:
         s = self.p.track_scale
         Ks = self.K.copy()
         Ks[:2] /= s   # pixel i of the subsampled grid is pixel s*i of the full one
@@ -153,8 +196,13 @@ class KinectFusion:
         if (model_depth > 0).mean() < 0.01:
             return TrackResult(False, self.T_world_cam.copy(), 0.0, np.inf,
                                "the model is not in view from the last pose")
+        anc = None
+        if anchors is not None and len(anchors):
+            T_cam_world = np.linalg.inv(T_prev)
+            anc = (anchors.origin_cam, anchors.dir_cam,
+                   anchors.point_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3])
         fit = icp_point_to_plane(d[::s, ::s], model_depth, Ks, np.eye(4), self.p.iterations,
-                                 self.p.outlier_m, self.p.huber_m)
+                                 self.p.outlier_m, self.p.huber_m, anchors=anc, anchor_share=self.p.anchor_share)
         T_rel, fitness, rmse = fit["T"], fit["fitness"], fit["rmse_m"]
         T_new = T_prev @ T_rel
         step_m = float(np.linalg.norm(T_rel[:3, 3]))
@@ -170,8 +218,8 @@ class KinectFusion:
         elif step_m > self.p.max_step_m or step_deg > self.p.max_step_deg:
             reason = f"implausible jump of {step_m * 100:.1f} cm / {step_deg:.1f} deg in one frame"
         if reason:
-            return TrackResult(False, self.T_world_cam.copy(), fitness, rmse, reason)
-        return TrackResult(True, T_new.copy(), fitness, rmse)
+            return TrackResult(False, self.T_world_cam.copy(), fitness, rmse, reason, fit["anchor_m"])
+        return TrackResult(True, T_new.copy(), fitness, rmse, anchor_m=fit["anchor_m"])
 
     # ------------------------------------------------------------ integration
 

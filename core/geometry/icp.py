@@ -7,13 +7,22 @@ tangent planes. open3d's own point-to-plane kernel was tried first: in 0.20 its 
 maps are not unit length and its steps stall millimetres from the answer on a board
 scene, so the tracker is written out here, where it can be tested.
 
-Shapes are static per pyramid level, so each level compiles once per scan.
+Ray anchors tie the pose to points known in the target frame: the four board circles,
+whose centres are seen as rays from the camera. Depth alone leaves a motion free on
+a solid of revolution standing on a plane (the turn about its axis: a ball on the
+board); each anchor adds the distance from its known point to its ray, Huber-weighted,
+with a total weight that is a fixed share of the depth term's.
+
+Shapes are static per pyramid level (anchors are padded to ``MAX_ANCHORS``), so each
+level compiles once per scan.
 """
 from __future__ import annotations
 
 from functools import partial
 
 import numpy as np
+
+MAX_ANCHORS = 4
 
 
 def vertex_map(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -65,10 +74,24 @@ def _so3_exp(w):
     return jnp.eye(3, dtype=w.dtype) + a * W + b * (W @ W)
 
 
+def _anchor_residuals(x, T, origin_src, dir_src, point_tgt):
+    """Distances (A, 3) from each known point (A, 3) to its ray after the increment
+    x = (rotation vector, translation) is applied on the left of T (4, 4)."""
+    import jax.numpy as jnp
+
+    R = _so3_exp(x[:3])
+    o = (origin_src @ T[:3, :3].T + T[:3, 3]) @ R.T + x[3:]
+    e = dir_src @ (R @ T[:3, :3]).T
+    q = o - point_tgt
+    return q - e * (q * e).sum(1, keepdims=True)
+
+
 @partial(__import__("jax").jit, static_argnames=("n_iter",))
-def _icp_level(src, tgt_v, tgt_n, K, T0, n_iter: int, outlier_m, huber_m):
+def _icp_level(src, tgt_v, tgt_n, K, T0, anchors, n_iter: int, outlier_m, huber_m):
     import jax
     import jax.numpy as jnp
+
+    origin_src, dir_src, point_tgt, anchor_w, anchor_share, anchor_huber_m = anchors
 
     h, w = tgt_v.shape[:2]
     tv = tgt_v.reshape(-1, 3)
@@ -92,6 +115,15 @@ def _icp_level(src, tgt_v, tgt_n, K, T0, n_iter: int, outlier_m, huber_m):
         Jw = J * wt[:, None]
         A = Jw.T @ J
         b = Jw.T @ r
+        # Anchors: a share of the depth term's weight, split evenly over those given.
+        x0 = jnp.zeros(6, T.dtype)
+        ra = _anchor_residuals(x0, T, origin_src, dir_src, point_tgt)               # (A, 3)
+        Ja = jax.jacfwd(_anchor_residuals)(x0, T, origin_src, dir_src, point_tgt)   # (A, 3, 6)
+        da = jnp.sqrt((ra * ra).sum(1))
+        hub = jnp.where(da < anchor_huber_m, 1.0, anchor_huber_m / jnp.maximum(da, 1e-12))
+        wa = anchor_w * hub * anchor_share * wt.sum() / jnp.maximum(anchor_w.sum(), 1.0)
+        A = A + jnp.einsum("a,aki,akj->ij", wa, Ja, Ja)
+        b = b + jnp.einsum("a,aki,ak->i", wa, Ja, ra)
         return A, b, ok.sum(), (wt * r * r).sum(), wt.sum()
 
     def step(_, T):
@@ -103,25 +135,51 @@ def _icp_level(src, tgt_v, tgt_n, K, T0, n_iter: int, outlier_m, huber_m):
 
     T = jax.lax.fori_loop(0, n_iter, step, T0)
     A, b, count, wsse, wsum = normal_eqs(T)
-    return T, A, count, wsse, wsum
+    anchor_m = jnp.sqrt((_anchor_residuals(jnp.zeros(6, T.dtype), T, origin_src, dir_src, point_tgt) ** 2).sum(1))
+    return T, A, count, wsse, wsum, anchor_m
+
+
+def _padded_anchors(anchors, share: float, huber_m: float):
+    """The anchors (origin_src, dir_src, point_tgt, each (A <= MAX_ANCHORS, 3)) as the
+    fixed-shape tuple ``_icp_level`` takes; None gives all-zero weights."""
+    import jax.numpy as jnp
+
+    O, D, Y = (np.zeros((MAX_ANCHORS, 3), np.float32) for _ in range(3))
+    D[:, 2] = 1.0
+    w = np.zeros(MAX_ANCHORS, np.float32)
+    if anchors is not None:
+        k = len(anchors[0])
+        if k > MAX_ANCHORS:
+            raise ValueError(f"at most {MAX_ANCHORS} anchors, got {k}")
+        O[:k], D[:k], Y[:k] = (np.asarray(a, np.float32) for a in anchors)
+        w[:k] = 1.0
+    return (jnp.asarray(O), jnp.asarray(D), jnp.asarray(Y), jnp.asarray(w),
+            jnp.float32(share), jnp.float32(huber_m))
 
 
 def icp_point_to_plane(src_depth: np.ndarray, tgt_depth: np.ndarray, K: np.ndarray,
                        T_init: np.ndarray, iterations: tuple[int, ...],
-                       outlier_m: float = 0.04, huber_m: float = 0.01, weak_ratio: float = 2e-3) -> dict:
+                       outlier_m: float = 0.04, huber_m: float = 0.01, weak_ratio: float = 2e-3,
+                       anchors: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                       anchor_share: float = 0.1, anchor_huber_m: float = 0.005) -> dict:
     """Align a depth frame to a predicted one, coarse to fine.
 
     src_depth, tgt_depth: (H, W) metres on the same grid with intrinsics K (3, 3).
     T_init: (4, 4) initial T_tgt_src. iterations: Gauss-Newton steps per level, finest
     first (a level of k is the image subsampled by 2^k).
+    anchors: optional (origin_src, dir_src, point_tgt), each (A, 3): rays in source
+    coordinates (unit directions) that must pass through points known in target
+    coordinates; their summed weight is ``anchor_share`` of the depth term's.
 
     Returns {"T" (4, 4) T_tgt_src, "fitness" (paired / valid source pixels, finest level),
     "rmse_m", "weak_dims" (how many motions the scene hardly constrains: eigenvalues of the
     6x6 system, rotations scaled by the median depth, below ``weak_ratio`` of the largest;
-    a bare plane has 3), "cond"}.
+    a bare plane has 3), "cond", "anchor_m" (A,) each anchor's final distance to its ray}.
     """
     import jax.numpy as jnp
 
+    anc = _padded_anchors(anchors, anchor_share, anchor_huber_m)
+    n_anchor = 0 if anchors is None else len(anchors[0])
     T = jnp.asarray(T_init, jnp.float32)
     out = None
     for lvl in reversed(range(len(iterations))):
@@ -131,19 +189,22 @@ def icp_point_to_plane(src_depth: np.ndarray, tgt_depth: np.ndarray, K: np.ndarr
         sd = np.ascontiguousarray(src_depth[::s, ::s])
         tvm = vertex_map(np.ascontiguousarray(tgt_depth[::s, ::s]), Kl)
         tn = normal_map(tvm)
-        T, A, count, wsse, wsum = _icp_level(
+        T, A, count, wsse, wsum, anchor_m = _icp_level(
             jnp.asarray(vertex_map(sd, Kl).reshape(-1, 3)), jnp.asarray(tvm), jnp.asarray(tn),
-            jnp.asarray(Kl, jnp.float32), T, int(iterations[lvl]), float(outlier_m), float(huber_m))
+            jnp.asarray(Kl, jnp.float32), T, anc, int(iterations[lvl]), float(outlier_m), float(huber_m))
         if lvl == 0:
             n_valid = max(1, int((sd > 0).sum()))
             out = (A, int(count), float(wsse), float(wsum), n_valid)
     A, count, wsse, wsum, n_valid = out
     A = np.asarray(A, np.float64)
+    anchor_m = np.asarray(anchor_m, np.float64)[:n_anchor]
     if not (np.isfinite(A).all() and np.isfinite(np.asarray(T)).all()) or count < 6:
-        return {"T": np.eye(4), "fitness": 0.0, "rmse_m": np.inf, "weak_dims": 6, "cond": np.inf}
+        return {"T": np.eye(4), "fitness": 0.0, "rmse_m": np.inf, "weak_dims": 6, "cond": np.inf,
+                "anchor_m": np.full(n_anchor, np.inf)}
     L = float(np.median(src_depth[src_depth > 0]))
     S = np.diag([1 / L] * 3 + [1.0] * 3)
     ev = np.linalg.eigvalsh(S @ A @ S)
     return {"T": np.asarray(T, np.float64), "fitness": count / n_valid,
             "rmse_m": float(np.sqrt(wsse / max(wsum, 1e-12))),
-            "weak_dims": int((ev < weak_ratio * ev[-1]).sum()), "cond": float(ev[-1] / max(ev[0], 1e-30))}
+            "weak_dims": int((ev < weak_ratio * ev[-1]).sum()), "cond": float(ev[-1] / max(ev[0], 1e-30)),
+            "anchor_m": anchor_m}

@@ -30,7 +30,7 @@ import numpy as np
 class Circle:
     center_px: np.ndarray      # (2,) col, row, sub-pixel
     axes_px: tuple[float, float]
-    area_px: float
+    area_px: float             # the disc's area (at half its contrast), not the thresholded blob's
 
 
 @dataclass
@@ -55,13 +55,39 @@ def _gray(image: np.ndarray) -> np.ndarray:
     return img.astype(np.float32)
 
 
-def detect_circles(image: np.ndarray, min_area_px: float = 20.0, max_area_frac: float = 0.05,
-                   blur_px: float = 1.5) -> list[Circle]:
+def _local_contrast(g: np.ndarray, blur_px: float, background_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """(smoothed image, ratio to its local background), both (H, W) float32.
+
+    The background is a grey-scale opening wider than any circle, taken at quarter
+    resolution (a 61-pixel opening at full size costs more than the rest of detection).
+    White paper on black paper keeps about the same ratio at any distance, tilt or
+    emitter falloff, where a global threshold loses the far, grazing circles next to a
+    near, bright one.
+    """
+    import cv2
+
+    gb = cv2.GaussianBlur(g, (0, 0), blur_px) if blur_px > 0 else g
+    h, w = g.shape
+    small = cv2.resize(gb, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_AREA)
+    k = max(3, background_px // 4) | 1
+    bg = cv2.morphologyEx(small, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    bg = cv2.resize(cv2.blur(bg, (3, 3)), (w, h), interpolation=cv2.INTER_LINEAR)
+    # A floor keeps the black background (and IR's dark areas) from dividing by ~0.
+    floor = 0.1 * float(np.median(gb)) + 1e-6
+    return gb, gb / np.maximum(bg, floor)
+
+
+def detect_circles(image: np.ndarray, min_area_px: float = 30.0, max_area_frac: float = 0.05,
+                   blur_px: float = 2.0, min_contrast: float = 1.8, background_px: int = 61) -> list[Circle]:
     """Bright filled ellipses in an IR (H, W) or RGB (H, W, 3) image, largest first.
 
-    The image is smoothed first (the Kinect's IR shows the emitter's speckle), split by
-    Otsu's threshold, and each blob is kept when an ellipse fits its outline
-    (filled area within 15% of the ellipse's, axis ratio above 0.2).
+    The image is smoothed first (the Kinect's IR shows the emitter's speckle); a pixel
+    is "white" where it is ``min_contrast`` times brighter than its local background
+    (``_local_contrast``), and each blob is kept when an ellipse fits its outline
+    (filled area within 20% of the ellipse's, axis ratio above 0.2). Centres are
+    contrast-weighted centroids over the blob, which are unbiased for an evenly lit disc
+    and finer than the outline's ellipse fit. Callers must expect false blobs
+    (highlights, bright texture): the board fit and the tracker's gating reject them.
     """
     import cv2
 
@@ -69,40 +95,39 @@ def detect_circles(image: np.ndarray, min_area_px: float = 20.0, max_area_frac: 
     lo, hi = np.percentile(g, [1, 99.9])
     if hi - lo <= 0:
         return []
-    g8 = np.clip((g - lo) / (hi - lo) * 255, 0, 255).astype(np.uint8)
-    if blur_px > 0:
-        g8 = cv2.GaussianBlur(g8, (0, 0), blur_px)
-    thr, bw = cv2.threshold(g8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    gb, ratio = _local_contrast((g - lo) / (hi - lo), blur_px, background_px)
+    bw = (ratio > min_contrast).astype(np.uint8)
     contours, _ = cv2.findContours(bw, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     max_area = max_area_frac * g.size
+    weight = np.clip(ratio - 0.5 * (1.0 + min_contrast), 0, None)
     out = []
-    gf = g8.astype(np.float32)
     for c in contours:
         area = cv2.contourArea(c)
         if not (min_area_px <= area <= max_area) or len(c) < 6:
             continue
-        (cx, cy), (a, b), _ = cv2.fitEllipse(c)
+        _, (a, b), _ = cv2.fitEllipse(c)
         if min(a, b) <= 0 or min(a, b) / max(a, b) < 0.2:
             continue
-        ell_area = np.pi * a * b / 4
-        if not 0.85 <= area / ell_area <= 1.15:
+        if not 0.8 <= area / (np.pi * a * b / 4) <= 1.2:
             continue
-        # Intensity-weighted centroid above the threshold, in a slightly grown window:
-        # unbiased for an evenly lit disc and finer than the outline's ellipse fit.
         x0, y0, w, h = cv2.boundingRect(c)
         pad = 3
         xa, ya = max(0, x0 - pad), max(0, y0 - pad)
         xb, yb = min(g.shape[1], x0 + w + pad), min(g.shape[0], y0 + h + pad)
-        win = np.clip(gf[ya:yb, xa:xb] - thr, 0, None)
-        mask = np.zeros_like(win, np.uint8)
+        mask = np.zeros((yb - ya, xb - xa), np.uint8)
         cv2.drawContours(mask, [c - [xa, ya]], -1, 1, thickness=-1)
-        win *= cv2.dilate(mask, np.ones((5, 5), np.uint8))
+        near = cv2.dilate(mask, np.ones((5, 5), np.uint8)) > 0
+        win = weight[ya:yb, xa:xb] * near
         m = win.sum()
         if m <= 0:
             continue
         yy, xx = np.mgrid[ya:yb, xa:xb]
         center = np.array([(win * xx).sum() / m, (win * yy).sum() / m])
-        out.append(Circle(center, (float(a), float(b)), float(area)))
+        # The blob's outline lies where the blurred edge crosses the threshold, outside
+        # the disc; the disc's own area is where the contrast is half its plateau.
+        r = ratio[ya:yb, xa:xb][near]
+        half = 1.0 + 0.5 * (np.percentile(r, 90) - 1.0)
+        out.append(Circle(center, (float(a), float(b)), float((r > half).sum())))
     out.sort(key=lambda c: -c.area_px)
     return out
 
@@ -120,6 +145,17 @@ def fit_rigid(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = cd - R @ cs
     return T
+
+
+def mean_rigid(T: np.ndarray) -> np.ndarray:
+    """The rigid transform (4, 4) nearest to a set (n, 4, 4) of nearby ones: mean
+    translation, and the rotation nearest to the mean rotation matrix (chordal mean)."""
+    T = np.asarray(T, np.float64)
+    U, _, Vt = np.linalg.svd(T[:, :3, :3].sum(0))
+    out = np.eye(4)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    out[:3, 3] = T[:, :3, 3].mean(0)
+    return out
 
 
 def _fit_plane(P: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -242,6 +278,52 @@ def _pose_from_four(px, K_img, D, K_depth, T_di, L, r_m, uu, vv, hint) -> BoardP
         pick = min(tied, key=lambda c: c[2][1, 3])
     res, idx, T_board_cam = pick
     return BoardPose(T_board_cam, C[idx], px[idx], float(res), float(rms))
+
+
+def match_circles(centers_px: np.ndarray, K_img: np.ndarray, T_board_cam: np.ndarray, markers_meta: dict,
+                  areas_px: np.ndarray | None = None, max_gate_px: float = 40.0,
+                  area_tolerance: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Detected centres (k, 2) matched to the layout's circles as a pose predicts them.
+
+    Each circle in front of the camera is projected with T_board_cam (4, 4) and K_img;
+    the nearest unused detection within the gate (a third of the smallest distance
+    between projected circles, at most ``max_gate_px``) is taken. With the blobs' areas
+    (k,), a match whose area is not within ``area_tolerance`` of the projected disc's is
+    dropped: a circle cut by an occluding edge or the image border has a shifted centroid.
+    Returns (labels (m,) int, centres (m, 2)) for the m circles matched.
+    """
+    C = np.asarray(centers_px, np.float64).reshape(-1, 2)
+    layout = np.asarray(markers_meta["centers_m"], np.float64)
+    X = np.concatenate([layout, np.zeros((len(layout), 1)), np.ones((len(layout), 1))], 1)
+    P = (np.linalg.inv(T_board_cam) @ X.T).T[:, :3]
+    front = P[:, 2] > 1e-3
+    uv = P[:, :2] / np.where(front, P[:, 2], 1.0)[:, None] * [K_img[0, 0], K_img[1, 1]] + K_img[:2, 2]
+    if len(C) == 0 or not front.any():
+        return np.zeros(0, int), np.zeros((0, 2))
+    sep = np.linalg.norm(uv[front, None] - uv[None, front], axis=2)
+    sep = sep[sep > 0].min() if front.sum() > 1 else 3 * max_gate_px
+    gate = min(max_gate_px, sep / 3)
+    dist = np.linalg.norm(uv[:, None] - C[None], axis=2)
+    dist[~front] = np.inf
+    if areas_px is not None:
+        # A small disc of radius r at P, tilted by theta from its ray, covers the solid angle
+        # pi r^2 cos(theta) / |P|^2, which is f^2 |P|^3 / z^3 times that in pixels.
+        n_cam = np.linalg.inv(T_board_cam)[:3, 2]
+        dist_m = np.maximum(np.linalg.norm(P, axis=1), 1e-9)
+        cos_t = np.abs(P @ n_cam) / dist_m
+        r_m = float(markers_meta["radius_m"])
+        want = np.pi * K_img[0, 0] * K_img[1, 1] * r_m ** 2 * cos_t * dist_m / np.maximum(P[:, 2], 1e-3) ** 3
+        ratio = np.asarray(areas_px, np.float64)[None, :] / np.maximum(want[:, None], 1e-9)
+        dist[np.abs(ratio - 1.0) > area_tolerance] = np.inf
+    labels, centres, used = [], [], set()
+    for k in np.argsort(dist.min(1)):
+        j = int(np.argmin(np.where([i in used for i in range(len(C))], np.inf, dist[k])))
+        if dist[k, j] <= gate and j not in used:
+            used.add(j)
+            labels.append(int(k))
+            centres.append(C[j])
+    order = np.argsort(labels)
+    return np.asarray(labels, int)[order], np.asarray(centres, np.float64).reshape(-1, 2)[order]
 
 
 # ---------------------------------------------------------------- the capture box

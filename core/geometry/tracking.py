@@ -4,8 +4,11 @@ geometry and environment stages).
 The board frame comes from the circles in an IR or RGB frame taken with a depth frame:
 directly when the first frame shows them, else through the model when a later phase
 starts (``relocalise.py``), since each phase is its own sweep and the geometry phase
-may hold depth alone. Lost frames are retried from the markers when they are in view,
-else from the last good pose.
+may hold depth alone. Once the board is known, the circles seen in each same-instant
+IR or RGB image are matched to the board as the predicted pose places them and join
+the alignment as ray anchors (``icp.py``): they hold the turn about a ball's axis that
+depth cannot see, and stop drift. Lost frames are retried from the markers when they
+are in view, else from the last good pose.
 """
 from __future__ import annotations
 
@@ -19,8 +22,8 @@ from ..calib.depth import intrinsics
 from ..kinect.decode import demosaic_grbg
 from ..session import Progress
 from .depth_scale import depth_metres_checked
-from .fusion import FusionParams, KinectFusion
-from .markers import MarkerError, board_pose, detect_circles
+from .fusion import FusionParams, KinectFusion, RayAnchors
+from .markers import MarkerError, board_pose, detect_circles, match_circles, mean_rigid
 from .points import vertex_normals
 from .relocalise import relocalise_board
 
@@ -52,22 +55,61 @@ def _marker_image(frames: list, meta: dict):
     return None
 
 
-def find_board(frames: list, depth_m: np.ndarray, meta: dict, hint: np.ndarray | None, where: str):
-    """T_board_depth (4, 4) from the circles in a group's IR/RGB image, or None."""
-    mi = _marker_image(frames, meta)
-    if mi is None or "markers" not in meta:
-        return None
-    img, K_img, T_depth_img = mi
-    circles = detect_circles(img)
-    if len(circles) < 4:
-        return None
-    hint_img = None if hint is None else hint @ T_depth_img
-    try:
-        bp = board_pose(np.array([c.center_px for c in circles]), K_img, depth_m, intrinsics(meta["depth"]),
-                        meta["markers"], T_depth_img=T_depth_img, T_board_cam_hint=hint_img, frame=where)
-    except MarkerError:
-        return None
-    return bp.T_board_cam @ np.linalg.inv(T_depth_img)
+@dataclass
+class MarkerView:
+    """The circles found in one same-instant IR or RGB image.
+
+    centers_px: (k, 2); areas_px: (k,); K_img (3, 3) that image's intrinsics;
+    T_depth_img (4, 4) maps its camera's coordinates to the depth camera's.
+    """
+
+    centers_px: np.ndarray
+    areas_px: np.ndarray
+    K_img: np.ndarray
+    T_depth_img: np.ndarray
+
+    @classmethod
+    def of(cls, frames: list, meta: dict) -> "MarkerView | None":
+        mi = _marker_image(frames, meta)
+        if mi is None or "markers" not in meta:
+            return None
+        img, K_img, T_depth_img = mi
+        circles = detect_circles(img)
+        return cls(np.array([c.center_px for c in circles]).reshape(-1, 2),
+                   np.array([c.area_px for c in circles], np.float64), K_img, T_depth_img)
+
+    def board(self, depth_m: np.ndarray, meta: dict, hint: np.ndarray | None, where: str):
+        """T_board_depth (4, 4) from four or more circles and the depth map, or None.
+
+        With a hint (the expected T_board_depth), only the circles it predicts are tried."""
+        centers = self.centers_px
+        hint_img = None if hint is None else hint @ self.T_depth_img
+        if hint_img is not None:
+            centers = match_circles(centers, self.K_img, hint_img, meta["markers"], self.areas_px)[1]
+        if len(centers) < 4:
+            return None
+        try:
+            bp = board_pose(centers, self.K_img, depth_m, intrinsics(meta["depth"]), meta["markers"],
+                            T_depth_img=self.T_depth_img, T_board_cam_hint=hint_img, frame=where)
+        except MarkerError:
+            return None
+        return bp.T_board_cam @ np.linalg.inv(self.T_depth_img)
+
+    def anchors(self, markers_meta: dict, T_board_W: np.ndarray, T_world_depth: np.ndarray) -> RayAnchors | None:
+        """The circles matched to the board as the pose T_world_depth predicts them, as rays."""
+        T_board_img = T_board_W @ T_world_depth @ self.T_depth_img
+        labels, px = match_circles(self.centers_px, self.K_img, T_board_img, markers_meta, self.areas_px)
+        if len(labels) == 0:
+            return None
+        d_img = np.stack([(px[:, 0] - self.K_img[0, 2]) / self.K_img[0, 0],
+                          (px[:, 1] - self.K_img[1, 2]) / self.K_img[1, 1], np.ones(len(px))], 1)
+        d = d_img @ self.T_depth_img[:3, :3].T
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        layout = np.asarray(markers_meta["centers_m"], np.float64)[labels]
+        X_board = np.concatenate([layout, np.zeros((len(labels), 1))], 1)
+        T_W_board = np.linalg.inv(T_board_W)
+        return RayAnchors(np.repeat(self.T_depth_img[None, :3, 3], len(labels), 0), d,
+                          X_board @ T_W_board[:3, :3].T + T_W_board[:3, 3], labels)
 
 
 def _points_cam(depth_m: np.ndarray, K: np.ndarray, step: int = 4) -> np.ndarray:
@@ -115,6 +157,7 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
     n_total = max(1, len(source)) if hasattr(source, "__len__") else None
     ids, times, poses, lost = log.ids, log.times, log.poses, log.lost
     T_board_W = None            # the board in the model's world frame, once known
+    board_Ts: list = []         # its estimates from single frames, averaged into T_board_W
     prev_phase, lost_since = None, None
     cam_sum, cam_n = np.zeros(3), 0
 
@@ -128,17 +171,19 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
         where = f"frame {dfr.i} ({phase})"
         depth_m = depth_metres_checked(dfr.data, meta["depth"], where)
         new_phase = phase != prev_phase and prev_phase is not None
-        need_board = T_board_W is None or new_phase or lost_since is not None
+        need_board = T_board_W is None or lost_since is not None
         hint = None if T_board_W is None else T_board_W @ kf.T_world_cam
-        T_bd = find_board(grp, depth_m, meta, hint, where) if need_board else None
+        view = MarkerView.of(grp, meta)
+        T_bd = view.board(depth_m, meta, hint, where) if need_board and view is not None else None
 
         if kf.n_integrated == 0 and not ids:
             # The first frame founds the model; the board frame is the world when it is seen.
             if T_bd is not None:
                 kf.T_world_cam = T_bd.copy()
                 T_board_W = np.eye(4)
+                board_Ts = [T_board_W]
             res = kf.track(depth_m)
-        elif new_phase or lost_since is not None:
+        elif lost_since is not None or (new_phase and T_board_W is None):
             guess = None
             if T_bd is not None and T_board_W is None:
                 cam_up = cam_sum / max(cam_n, 1)
@@ -147,15 +192,23 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
                                        V, vertex_normals(V, F), cam_up - V.mean(0))
                 if rel.fitness > 0.3:
                     T_board_W = np.linalg.inv(rel.T_model_board)
+                    board_Ts = [T_board_W]
                     yield Progress(stage, 0.0, f"{where}: board located in the model "
                                    f"(fit {rel.fitness:.0%}, {rel.rmse_m * 1000:.1f} mm)")
             if T_bd is not None and T_board_W is not None:
                 guess = _best_labelling(kf, depth_m, np.linalg.inv(T_board_W), T_bd, meta["markers"])
             res = kf.track(depth_m, guess)
         else:
-            res = kf.track(depth_m)
-            if res.ok and T_bd is not None and T_board_W is None:
-                T_board_W = T_bd @ np.linalg.inv(res.T_world_cam)
+            # The sensor does not move when the streams switch, so a new phase tracks on.
+            anchors = None
+            if view is not None and T_board_W is not None:
+                anchors = view.anchors(meta["markers"], T_board_W, kf.predicted_pose())
+            res = kf.track(depth_m, anchors=anchors)
+            if res.ok and T_board_W is not None and 0 < len(board_Ts) < params.board_frames and view is not None:
+                T_bd = view.board(depth_m, meta, T_board_W @ res.T_world_cam, where)
+            if res.ok and T_bd is not None:
+                board_Ts.append(T_bd @ np.linalg.inv(res.T_world_cam))
+                T_board_W = mean_rigid(np.stack(board_Ts))
 
         if res.ok:
             if lost_since is not None:
