@@ -13,8 +13,8 @@ cos_h = n.(w + wo) / |w + wo| = (cos_i + cos_o) / |w + wo|. Then
 root cancelled, so a (query, texel) pair costs one exp, one division and one square
 root. Queries go in chunks of CHUNK rows (a chunk's (CHUNK, T) temporaries stay in
 cache); the cosines are element-wise products with the texel directions' rows (XLA's
-dot is slow for an inner size of 3) and only the final sum over texels is a matrix
-product. Cost: M * T lobe evaluations, about 1 ns each on one core.
+dot is slow for an inner size of 3) and the sum over texels is one fused reduction.
+Cost: M * T lobe evaluations, about 1 ns each on one core.
 """
 from __future__ import annotations
 
@@ -58,31 +58,50 @@ def _pad_rows(args: tuple) -> tuple:
     return tuple(jnp.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1)) for a in args)
 
 
-def _cosines(dirs_t: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
-    """v (c, 3) against texel directions given as rows dirs_t (3, T) -> (c, T)."""
-    return v[:, 0:1] * dirs_t[0] + v[:, 1:2] * dirs_t[1] + v[:, 2:3] * dirs_t[2]
+def texel_rows(dirs: jnp.ndarray, l_dw: jnp.ndarray) -> tuple[tuple, tuple]:
+    """Texel directions (T, 3) and L*dw (T, C) as tuples of (T,) rows for the chunk kernels.
+
+    Split before the chunk loop: rows sliced inside the loop body make XLA's fused loop
+    2x slower.
+    """
+    return tuple(dirs.T), tuple(l_dw.T)
 
 
-def specular_chunk(dirs_t: jnp.ndarray, l_dw: jnp.ndarray, n: jnp.ndarray, wo: jnp.ndarray,
+def _cosines(d_rows: tuple, v: jnp.ndarray) -> jnp.ndarray:
+    """v (c, 3) against the texel directions' rows d_rows (3 x (T,)) -> (c, T)."""
+    return v[:, 0:1] * d_rows[0] + v[:, 1:2] * d_rows[1] + v[:, 2:3] * d_rows[2]
+
+
+def _weighted_sums(w: jnp.ndarray, l_cols: tuple) -> jnp.ndarray:
+    """w (c, T) against C columns l_cols (C x (T,)) -> (c, C), as one C-output reduction that
+    XLA fuses with w's producer (a dot would first write w out: 30 % of the kernel)."""
+    sums = jax.lax.reduce(tuple(w * col for col in l_cols), (np.float32(0),) * len(l_cols),
+                          lambda a, b: tuple(x + y for x, y in zip(a, b)), (1,))
+    return jnp.stack(sums, -1)
+
+
+def specular_chunk(d_rows: tuple, l_cols: tuple, n: jnp.ndarray, wo: jnp.ndarray,
                    alpha: jnp.ndarray) -> jnp.ndarray:
-    """S for c queries n, wo (c, 3), alpha (c,), texel directions dirs_t (3, T), L*dw (T, C) -> (c, C)."""
-    ci = _cosines(dirs_t, n)
+    """S for c queries n, wo (c, 3), alpha (c,) over the texels of :func:`texel_rows` -> (c, C)."""
+    ci = _cosines(d_rows, n)
     co = (n * wo).sum(-1, keepdims=True)
     # |w + wo|^2 as a sum of squares: 2 + 2 w.wo cancels catastrophically near the mirror
     # direction of a grazing view, where the lobe lies.
-    hh = sum((dirs_t[k] + wo[:, k:k + 1]) ** 2 for k in range(3))
+    hh = sum((d_rows[k] + wo[:, k:k + 1]) ** 2 for k in range(3))
     inv_a2 = (1.0 / (alpha * alpha))[:, None]
-    lobe = jnp.exp(inv_a2 - inv_a2 * jnp.maximum(hh, 1e-12) / (ci + co) ** 2)
+    lobe = jnp.exp(inv_a2 - inv_a2 * hh / (ci + co) ** 2)
     w = jnp.where(ci > 0, lobe * jnp.sqrt(jnp.maximum(ci, 0.0)), 0.0)
     scale = inv_a2 / (4.0 * jnp.pi) * jax.lax.rsqrt(jnp.maximum(co, 1e-12))
-    return jnp.where(co > 0, (w @ l_dw) * scale, 0.0)
+    return jnp.where(co > 0, _weighted_sums(w, l_cols) * scale, 0.0)
 
 
 @jax.jit
 def diffuse_sum(dirs: jnp.ndarray, l_dw: jnp.ndarray, n: jnp.ndarray) -> jnp.ndarray:
     """D for normals n (M, 3), given texel dirs (T, 3) and L*dw (T, C) -> (M, C)."""
+    d_rows, l_cols = texel_rows(dirs, l_dw)
+
     def one(nc):
-        return jnp.maximum(_cosines(dirs.T, nc), 0.0) @ l_dw / jnp.pi
+        return _weighted_sums(jnp.maximum(_cosines(d_rows, nc), 0.0), l_cols) / jnp.pi
     return chunked(one, _pad_rows((n,)))[:n.shape[0]]
 
 
@@ -90,7 +109,7 @@ def diffuse_sum(dirs: jnp.ndarray, l_dw: jnp.ndarray, n: jnp.ndarray) -> jnp.nda
 def specular_sum(dirs: jnp.ndarray, l_dw: jnp.ndarray, n: jnp.ndarray, wo: jnp.ndarray,
                  alpha: jnp.ndarray) -> jnp.ndarray:
     """S for n, wo (M, 3) unit and alpha (M,), given dirs (T, 3) and L*dw (T, C) -> (M, C)."""
-    return chunked(partial(specular_chunk, dirs.T, l_dw), _pad_rows((n, wo, alpha)))[:n.shape[0]]
+    return chunked(partial(specular_chunk, *texel_rows(dirs, l_dw)), _pad_rows((n, wo, alpha)))[:n.shape[0]]
 
 
 @dataclass(frozen=True)

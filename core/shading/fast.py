@@ -32,7 +32,7 @@ import numpy as np
 from ..sphere_map import hemi_texel_solid_angles
 from .environment import EnvTexels, env_texels
 from .diffuse_table import diffuse_table, read_diffuse
-from .exact import chunked, specular_chunk, specular_sum
+from .exact import chunked, specular_chunk, specular_sum, texel_rows
 from .sphere_lookup import bilinear_flat, pad_squares, tangent_frames
 
 N_RINGS = 4
@@ -155,7 +155,7 @@ def _specular(flat, res, off, samples, alphas, albedo, coarse_dirs, coarse_l_dw,
     n, wo (M, 3), cluster (M,), M a multiple of CHUNK; the counts are traced, so one
     compiled shape serves every split and each path runs only over its own chunks.
     """
-    coarse = chunked(partial(specular_chunk, coarse_dirs.T, coarse_l_dw), (n, wo, alphas[cluster]),
+    coarse = chunked(partial(specular_chunk, *texel_rows(coarse_dirs, coarse_l_dw)), (n, wo, alphas[cluster]),
                      0, n_broad)
     sampled = chunked(partial(_sampled, flat, res, off, samples, alphas, albedo), (n, wo, cluster),
                       n_broad, n_rows)
