@@ -2,21 +2,39 @@
 
 Used by ``./appfusion scan`` / ``demo``, by ``blender --background --python appfusion -- scan``
 and by the batch operator. Progress lines go to stdout.
+
+A run writes its files into ``OUTPUT/.incoming`` and moves them over the folder's only when
+every one is written, so a run that fails (a stage, a full disk) leaves the previous asset
+whole; its report then goes to ``report.failed.json``.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import importlib
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
 from ..core import session as session_mod
+from ..core.bake.export import MAP_FILES, write_json, write_text
+from ..core.exr import DiskFullError, free_bytes
 from ..core.session import STAGES, REQUIRES, Session, Settings
 from ..core.sources import source_for_input
 
 SCAN_MARK = "scan.json"
+INCOMING = ".incoming"
+FAILED_REPORT = "report.failed.json"
+# The files of an asset, by the step that writes them: a run that made a group replaces the
+# whole group (an old map the new run did not make is removed with it).
+ASSET_GROUPS = (
+    ("mesh.obj", "clusters.json", "environment.exr", *MAP_FILES.values()),   # the finalize stage
+    ("scene.blend", "render.png"),                                            # Blender
+    ("poses.jsonl",),
+    ("report.json",),
+)
 
 
 def _log(msg: str) -> None:
@@ -48,9 +66,7 @@ def _guard_output(output: Path, input_spec: str, fingerprint: str, force: bool) 
             raise FileExistsError(f"{output} already holds the scan of {other.get('input')!r}; "
                                   "choose another --output or pass --force")
     output.mkdir(parents=True, exist_ok=True)
-    tmp = mark.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"input": input_spec, "fingerprint": fingerprint}))
-    os.replace(tmp, mark)
+    write_json(mark, {"input": input_spec, "fingerprint": fingerprint})
 
 
 def available_stages(wanted: list[str]) -> tuple[list[str], dict[str, str]]:
@@ -75,9 +91,39 @@ def available_stages(wanted: list[str]) -> tuple[list[str], dict[str, str]]:
 def write_poses(path: Path, geometry) -> None:
     lines = [json.dumps({"i": int(i), "T_board_depth": T.tolist()})
              for i, T in zip(geometry.frame_ids, geometry.T_board_depth)]
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("\n".join(lines) + ("\n" if lines else ""))
-    os.replace(tmp, path)
+    write_text(path, "\n".join(lines) + ("\n" if lines else ""))
+
+
+def commit_incoming(incoming: Path, output: Path) -> list[str]:
+    """Move the run's files from ``incoming`` over ``output``'s, group by group
+    (ASSET_GROUPS), then remove ``incoming``. Returns the names moved."""
+    moved = []
+    for group in ASSET_GROUPS:
+        if not any((incoming / name).is_file() for name in group):
+            continue
+        for name in group:
+            if (incoming / name).is_file():
+                os.replace(incoming / name, output / name)   # a rename: needs no space
+                moved.append(name)
+            else:
+                (output / name).unlink(missing_ok=True)
+    (output / FAILED_REPORT).unlink(missing_ok=True)
+    shutil.rmtree(incoming)
+    return moved
+
+
+def _disk_full_message(e: BaseException, output: Path, stage: str | None) -> DiskFullError | None:
+    """A full-disk failure as a DiskFullError naming the asset file (not its place in
+    INCOMING), or the session's state when the error names no file; None for other errors."""
+    if not (isinstance(e, DiskFullError) or getattr(e, "errno", None) in (errno.ENOSPC, errno.EDQUOT)):
+        return None
+    name = getattr(e, "filename", None)
+    if name and Path(name).parent == output / INCOMING:
+        name = str(output / Path(name).name)
+    where = name or f"{output / '.session'} (the saved state of {stage or 'the session'})"
+    return DiskFullError(where, getattr(e, "free_bytes", None) or free_bytes(output),
+                         getattr(e, "cause", None) or f"{type(e).__name__}: {e}",
+                         kept="the folder's previous asset is unchanged")
 
 
 def scan(input_spec: str, output: str | Path, stages: list[str] | None = None,
@@ -91,32 +137,48 @@ def scan(input_spec: str, output: str | Path, stages: list[str] | None = None,
         raise ValueError(f"--stages: unknown stage(s) {', '.join(bad)}; stages are {', '.join(STAGES)}")
     src = source or source_for_input(input_spec)
     _guard_output(output, input_spec, _fingerprint(src.meta), force)
+    incoming = output / INCOMING
+    shutil.rmtree(incoming, ignore_errors=True)   # what a killed run left
+    incoming.mkdir()
     settings = settings or Settings()
-    settings.options.setdefault("finalize", {})["output_dir"] = str(output)
+    settings.options.setdefault("finalize", {})["output_dir"] = str(incoming)
     runnable, missing = available_stages(wanted)
     for stage, why in missing.items():
         log(f"[scan] {stage}: skipped, {why}")
     sess = Session(src, settings, workdir=output / ".session")
     t0 = time.perf_counter()
     last_print = 0.0
-    failed = None
+    step = None   # the stage (or step) under way, for the failure message
     try:
         for p in sess.run(runnable):
+            step = p.stage
             now = time.perf_counter()
             if now - last_print > 0.5 or p.fraction >= 1.0:
                 log(f"[{p.stage}] {100 * p.fraction:5.1f}% {p.message}")
                 last_print = now
-    except Exception as e:  # report which stage failed, then re-raise for the exit code
-        failed = f"{sess.active or '?'}: {type(e).__name__}: {e}"
-        log(f"[scan] FAILED in {failed}")
-        raise
-    finally:
-        report = build_report(sess, src, missing, failed, time.perf_counter() - t0)
+        step = "writing the asset"
         if sess.results.get("geometry") is not None:
-            write_poses(output / "poses.jsonl", sess.results["geometry"])
-        blender = _write_blender(sess, output, report, render, log) if failed is None else {}
-        report.update(blender)
-        (output / "report.json").write_text(json.dumps(report, indent=1, default=float))
+            write_poses(incoming / "poses.jsonl", sess.results["geometry"])
+        report = build_report(sess, src, missing, None, time.perf_counter() - t0)
+        blender = _write_blender(sess, incoming, report, render, log, scan_name=scan_name_for(output))
+        report.update({k: str(output / Path(v).name) if k in ("blend", "render") and v else v
+                       for k, v in blender.items()})   # where they will be once moved
+        write_json(incoming / "report.json", report, default=float)
+        commit_incoming(incoming, output)
+    except Exception as e:  # report what failed, keep the previous asset, re-raise for the exit code
+        stage = sess.active or step
+        clear = _disk_full_message(e, output, stage)
+        failed = f"{stage or '?'}: {type(e).__name__}: {clear or e}"
+        log(f"[scan] FAILED in {failed}")
+        shutil.rmtree(incoming, ignore_errors=True)   # frees the space; the folder keeps its asset
+        try:
+            write_json(output / FAILED_REPORT, build_report(sess, src, missing, failed, time.perf_counter() - t0),
+                       default=float)
+        except OSError as e2:
+            log(f"[scan] could not write {output / FAILED_REPORT} either: {e2}")
+        if clear is not None:
+            raise clear from e
+        raise
     for stage, warns in sess.warnings.items():
         for w in warns:
             log(f"[{stage}] warning: {w}")
@@ -137,8 +199,9 @@ def scan_name_for(output: Path) -> str:
 
 
 def _write_blender(sess: Session, output: Path, report: dict, render: bool, log,
-                   fresh_file: bool = True) -> dict:
-    """Build scene.blend (and render.png) from the finalize stage's folder, when bpy is here."""
+                   fresh_file: bool = True, scan_name: str | None = None) -> dict:
+    """Build scene.blend (and render.png) in ``output``, the finalize stage's folder, when bpy
+    is here. The scan's Blender data is named ``scan_name`` (default: for ``output``)."""
     if sess.results.get("finalize") is None:
         return {}
     try:
@@ -153,7 +216,7 @@ def _write_blender(sess: Session, output: Path, report: dict, render: bool, log,
         bpy.ops.wm.read_homefile(use_empty=True)
     if sess.results.get("environment") is None:
         log("[scan] no environment phase: the World is left as it is")
-    scan_name = scan_name_for(output)
+    scan_name = scan_name or scan_name_for(output)
     scene_writer.write_scan(scan_name, output, set_world=sess.results.get("environment") is not None)
     blend = scene_writer.save_blend(output / "scene.blend")
     out = {"blend": str(blend), "scan_name": scan_name}
@@ -161,7 +224,7 @@ def _write_blender(sess: Session, output: Path, report: dict, render: bool, log,
         scene_writer.configure_cycles((512, 512), samples=32)
         out["render"] = str(scene_writer.render_still(output / "render.png"))
     out["blender_s"] = time.perf_counter() - t0
-    log(f"[scan] wrote {blend}" + (" and render.png" if render else ""))
+    log(f"[scan] wrote {blend.name}" + (" and render.png" if render else ""))
     return out
 
 

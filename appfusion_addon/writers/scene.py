@@ -9,7 +9,6 @@ object with its true materials as Principled BSDF, for render comparisons.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import numpy as np
 
 from ...core.bake.export import read_obj
 from ...core.bake.roughness_map import F0_BASE, ward_to_principled
+from ...core.exr import DiskFullError, atomic_write, read_exr
 from .camera import framing, look_at_camera, write_turntable
 from .material import write_attribute_material, write_material
 from .mesh import set_point_attribute, write_mesh
@@ -66,19 +66,18 @@ def _bounds(vertices: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def save_blend(path: str | Path) -> Path:
-    """Save the open file as ``path``: written beside it, then renamed, so a failure (disk
-    full) never leaves a half-written .blend under the final name. Map paths are stored
-    relative to the file."""
+    """Save the open file as ``path``: written beside it, then renamed (``atomic_write``), so
+    a failure never leaves a half-written .blend under the final name; a full disk raises
+    DiskFullError naming ``path``. Map paths are stored relative to the file."""
     path = Path(path).resolve()
-    tmp = path.with_name(path.stem + ".tmp.blend")
     try:
-        bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False,
-                                    relative_remap=True, compress=False)
-        if not tmp.is_file():
-            raise OSError(f"{tmp}: Blender did not write the file")
-        os.replace(tmp, path)
-    except BaseException as e:
-        tmp.unlink(missing_ok=True)
+        with atomic_write(path, ".tmp.blend") as tmp:
+            bpy.ops.wm.save_as_mainfile(filepath=str(tmp), copy=True, check_existing=False,
+                                        relative_remap=True, compress=False)
+            check_complete(tmp)
+    except DiskFullError:
+        raise
+    except Exception as e:
         raise OSError(f"{path}: could not save the .blend ({e})") from e
     return path
 
@@ -109,11 +108,32 @@ def render_still(path: str | Path, fmt: str = "PNG") -> Path:
     settings.file_format = fmt
     if fmt == "OPEN_EXR":
         settings.color_depth = "32"
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    scene.render.filepath = str(tmp)
-    bpy.ops.render.render(write_still=True)
-    os.replace(tmp, path)
+    with atomic_write(path, ".tmp" + path.suffix) as tmp:
+        scene.render.filepath = str(tmp)
+        bpy.ops.render.render(write_still=True)
+        check_complete(tmp)
     return path
+
+
+def check_complete(path: Path) -> None:
+    """Raise OSError when the file Blender wrote at ``path`` stops short: on a full disk
+    Blender 5.0 saves a truncated render and reports success. A PNG ends with its IEND
+    chunk, an uncompressed .blend with its ENDB block, an EXR reads back."""
+    path = Path(path)
+    if not path.is_file():
+        return   # atomic_write reports a missing file
+    if path.suffix == ".exr":
+        try:
+            read_exr(path)
+        except ValueError as e:
+            raise OSError(f"{path}: Blender wrote an incomplete image ({e})") from e
+        return
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - 64))
+        tail = f.read()
+    mark = {".png": b"IEND\xaeB`\x82", ".blend": b"ENDB"}.get(path.suffix)
+    if mark is not None and mark not in tail:
+        raise OSError(f"{path}: Blender wrote an incomplete file ({path.stat().st_size} bytes, no end marker)")
 
 
 def build_groundtruth_object(name: str, groundtruth_dir: str | Path, scan: str | None = None):

@@ -6,12 +6,11 @@ never leaves a half-written file under a final name.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
-from ..exr import write_exr
+from ..exr import atomic_write, write_exr
 
 # Map name -> file. Scalar maps hold one channel (Y), colour maps RGB.
 MAP_FILES = {
@@ -40,7 +39,7 @@ def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray, uv: np.
         lines += [f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in f]
     else:
         lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in f]
-    _atomic_text(path, "\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
     return path
 
 
@@ -86,13 +85,14 @@ def write_maps(out_dir: str | Path, maps: dict[str, np.ndarray]) -> dict[str, st
     return paths
 
 
-def write_json(path: str | Path, data) -> Path:
+def write_json(path: str | Path, data, **dumps) -> Path:
+    return write_text(path, json.dumps(data, indent=1, **dumps) + "\n")
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (``core.exr.atomic_write``: a full disk raises
+    DiskFullError naming ``path`` and leaves the old file)."""
     path = Path(path)
-    _atomic_text(path, json.dumps(data, indent=1) + "\n")
+    with atomic_write(path) as tmp:
+        tmp.write_text(text)
     return path
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
