@@ -5,7 +5,8 @@
   validates and every listed frame reads back equal to the bytes the device sent.
 - Stages: a child runs a Session over a small virtual Kinect recording and is killed at
   random moments inside the stages; ``Session.resume`` then finishes the run, and the
-  results equal an uninterrupted run's. Until the real stages land, the stand-in stages
+  results equal an uninterrupted run's (to 1e-6: every stage is reproducible run to run,
+  across processes and thread counts). Until the real stages land, the stand-in stages
   below checkpoint the way the contract asks (``ctx.save_checkpoint`` with ``next_frame``);
   ``test_kill_during_real_stages_then_resume`` runs the same check on the real ones and
   skips, with the reason, while they are missing.
@@ -191,6 +192,9 @@ def small_recording(tmp_path_factory):
     return simulate_recording("three-materials", tmp_path_factory.mktemp("sim") / "s.afrec", seed=3, frames=24)
 
 
+PATH_FIELDS = ("output_dir", "files")   # where a run wrote its asset: differs between the runs compared
+
+
 def _results_equal(a: dict, b: dict, stages) -> None:
     for s in stages:
         ra, rb = a.get(s), b.get(s)
@@ -198,6 +202,8 @@ def _results_equal(a: dict, b: dict, stages) -> None:
         if ra is None:
             continue
         for name in ra.__dataclass_fields__:
+            if name in PATH_FIELDS:
+                continue
             va, vb = getattr(ra, name), getattr(rb, name)
             if isinstance(va, np.ndarray) and va.dtype.kind in "fc":
                 np.testing.assert_allclose(va, vb, rtol=1e-6, atol=1e-9, err_msg=f"{s}.{name}")
@@ -207,30 +213,6 @@ def _results_equal(a: dict, b: dict, stages) -> None:
                 assert va == pytest.approx(vb, rel=1e-6), f"{s}.{name}"
             else:
                 assert va == vb, f"{s}.{name}"
-
-
-def _results_close(a: dict, b: dict, stages) -> None:
-    """Real stages are not bit-reproducible between identical runs (the geometry stage's poses
-    differ by ~6e-6 run to run, so the fused mesh, and the points sampled on it, differ), so
-    per-point arrays are compared by their distribution and everything else within 2 %."""
-    for s in stages:
-        ra, rb = a.get(s), b.get(s)
-        assert (ra is None) == (rb is None), s
-        if ra is None or not hasattr(ra, "__dataclass_fields__"):
-            continue
-        for name in ra.__dataclass_fields__:
-            va, vb = getattr(ra, name), getattr(rb, name)
-            if isinstance(va, np.ndarray) and va.dtype.kind in "fiu" and va.size:
-                va, vb = va.astype(np.float64), np.asarray(vb, np.float64)
-                if va.shape == vb.shape and np.allclose(va, vb, rtol=0.02, atol=1e-4):
-                    continue
-                assert va.ndim == vb.ndim and va.shape[1:] == vb.shape[1:], f"{s}.{name}: {va.shape} vs {vb.shape}"
-                for stat in (np.mean, np.std):
-                    # 5 mm: two identical uninterrupted runs' baked meshes differ by ~3 mm in mean
-                    np.testing.assert_allclose(stat(va, axis=0), stat(vb, axis=0), rtol=0.05, atol=5e-3,
-                                               err_msg=f"{s}.{name} ({stat.__name__})")
-            elif isinstance(va, float):
-                assert va == pytest.approx(vb, rel=0.02, abs=1e-4), f"{s}.{name}"
 
 
 def kill_and_resume(rec: Path, work: Path, kind: str, delays: list[float], implementations) -> Session:
@@ -302,10 +284,6 @@ def _real_stages_missing() -> str | None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="open (issue 11): with kill points that really land inside the run, a "
-                   "resumed run's reflectance alpha differs from an uninterrupted one by ~20% on this short "
-                   "session; the geometry stage is not bit-reproducible and the short session's alpha fit "
-                   "amplifies it")
 def test_kill_during_real_stages_then_resume(tmp_path, small_recording):
     why = _real_stages_missing()
     if why:
@@ -322,4 +300,4 @@ def test_kill_during_real_stages_then_resume(tmp_path, small_recording):
     delays = [3.0 + float(x) * run_s for x in rng.uniform(0.1, 0.66, min(POINTS, 2))]
     sess = kill_and_resume(small_recording, tmp_path / "work", "real", delays, None)
     assert sess.done == stages
-    _results_close(ref.results, sess.results, stages)
+    _results_equal(ref.results, sess.results, stages)

@@ -60,7 +60,7 @@ def run_geometry(ctx: StageContext) -> Generator[Progress, None, GeometryResult 
         ctx.warn("no geometry frame could be tracked: nothing was fused")
         yield Progress("geometry", 1.0, "nothing fused", warnings=list(ctx.warnings))
         return None
-    V, F = kf.extract_mesh()
+    V, F = canonical_mesh(*kf.extract_mesh())
     V = V @ T_board_W[:3, :3].T.astype(np.float32) + T_board_W[:3, 3].astype(np.float32)
     if board_found:
         box = meta["markers"]["box_m"]
@@ -84,3 +84,20 @@ def run_geometry(ctx: StageContext) -> Generator[Progress, None, GeometryResult 
     yield Progress("geometry", 1.0, f"fused {kf.n_integrated} frames, {len(V)} vertices, {len(P)} points",
                    preview={"points": P}, warnings=list(ctx.warnings))
     return result
+
+
+def canonical_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh (V, 3), (F, 3) with vertices sorted by position and faces by their vertex ids
+    (each face rotated to start at its lowest id, winding kept). open3d's marching cubes
+    returns the same surface in a different order run to run (its voxel hash map), and the
+    points are sampled by face index: without this, two identical runs sample different points."""
+    V = np.asarray(vertices)
+    F = np.asarray(faces)
+    if len(V) == 0:
+        return V, F
+    order = np.lexsort(V.T[::-1])
+    new_id = np.empty(len(V), F.dtype)
+    new_id[order] = np.arange(len(V), dtype=F.dtype)
+    F = new_id[F]
+    F = np.take_along_axis(F, (np.argmin(F, 1)[:, None] + np.arange(3)) % 3, 1)
+    return V[order], F[np.lexsort(F.T[::-1])]
