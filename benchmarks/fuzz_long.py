@@ -77,7 +77,7 @@ def run_fuzz(only: str | None) -> tuple[int, list[str]]:
     return sum(counts.values()), crashed
 
 
-def run_sessions(n: int, stop_at: float | None) -> tuple[int, list[str]]:
+def run_sessions(n: int, stop_at: float | None, seed: int = 2024) -> tuple[int, list[str]]:
     """Sessions run and their problems."""
     mod = _load(REPO / "tests" / "test_reliability_numeric.py")
     done = Counter()
@@ -85,7 +85,7 @@ def run_sessions(n: int, stop_at: float | None) -> tuple[int, list[str]]:
     def log(m: str) -> None:
         done["run"] += m.startswith("session ")
         print(m, flush=True)
-    problems = mod.run_random_sessions(n, log=log, stop_at=stop_at)
+    problems = mod.run_random_sessions(n, seed=seed, log=log, stop_at=stop_at)
     return done["run"], problems
 
 
@@ -108,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default=None, help="run only the targets whose name contains this")
     ap.add_argument("--sessions", type=int, default=0, help="also run this many randomised virtual sessions")
     ap.add_argument("--no-fuzz", action="store_true", help="skip the fuzz targets")
+    ap.add_argument("--seed", type=int, default=2024, help="seed of the sessions' random plans (default 2024)")
     ap.add_argument("--until", default=None, metavar="HH:MM",
                     help="start no session after this UTC time (the run reports how many it ran)")
     args = ap.parse_args(argv)
@@ -128,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{len(failed)} crashed{': ' + ', '.join(failed) if failed else ''}", flush=True)
     if args.sessions:
         t0 = time.perf_counter()
-        n_run, problems = run_sessions(args.sessions, stop_at)
+        n_run, problems = run_sessions(args.sessions, stop_at, args.seed)
         print(f"sessions: {n_run} of {args.sessions} run in {time.perf_counter() - t0:.0f} s, "
               f"{len(problems)} problems ({sum('NaN/inf' in p for p in problems)} non-finite outputs)", flush=True)
         for p in problems:

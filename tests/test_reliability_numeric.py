@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import json
 import math
 import shutil
 import tempfile
@@ -152,6 +153,7 @@ def run_session(plan: dict, work: Path) -> list[str]:
             sess.cancel()
             if not str(e) or type(e) in (FloatingPointError, ZeroDivisionError):
                 problems.append(f"{name}: {stage} stopped without a clear message: {type(e).__name__}: {e}")
+            plan.setdefault("stopped", []).append(f"{stage}: {e}"[:120])
             continue
         except Exception as e:   # anything else is a crash, not a clear stop
             sess.cancel()
@@ -165,7 +167,29 @@ def run_session(plan: dict, work: Path) -> list[str]:
         bad = non_finite(result)
         if bad:
             problems.append(f"{name}: {stage} result has NaN/inf in {', '.join(bad)}")
+        if stage == "reflectance":   # how often the degenerate "no fit" path ran
+            plan["unfitted"] = int((~np.asarray(result.fit_ok, bool)).sum())
+        if stage == "finalize":
+            problems += [f"{name}: {p}" for p in non_finite_files(Path(result.output_dir))]
+    plan["warnings"] = sum(len(w) for w in sess.warnings.values())
     return problems
+
+
+def non_finite_files(asset: Path) -> list[str]:
+    """NaN/inf in the asset's JSON (strict parse) and EXR maps."""
+    from appfusion.core.exr import read_exr
+
+    def refuse(const):
+        raise ValueError(f"{const} in the file")
+
+    bad = []
+    for f in sorted(asset.glob("*.json")):
+        try:
+            json.loads(f.read_text(), parse_constant=refuse)
+        except ValueError as e:
+            bad.append(f"{f.name}: {e}")
+    bad += [f"{f.name}: NaN/inf in the map" for f in sorted(asset.glob("*.exr")) if not np.isfinite(read_exr(f)).all()]
+    return bad
 
 
 def run_random_sessions(n: int, seed: int = 2024, short: bool = False, log=print,
@@ -215,3 +239,31 @@ def test_non_finite_detector_knows_its_answers():
 
     assert non_finite(R(np.zeros(3), 1.0, np.arange(3))) == []
     assert non_finite(R(np.array([0.0, np.nan]), math.inf, np.arange(3))) == ["a (1 of 2)", "b = inf"]
+
+
+def test_non_finite_files_reads_the_asset_strictly(tmp_path):
+    from appfusion.core.exr import write_exr
+
+    (tmp_path / "clusters.json").write_text(json.dumps({"clusters": [{"fit_residual": None, "ward_alpha": 0.2}]}))
+    write_exr(tmp_path / "alpha.exr", np.full((4, 4), 0.2, np.float32))
+    assert non_finite_files(tmp_path) == []
+    (tmp_path / "report.json").write_text(json.dumps({"alpha_sigma": float("nan")}))
+    assert non_finite_files(tmp_path) == ["report.json: NaN in the file"]
+
+
+def test_randomised_simulator_changes_materials_and_noise():
+    from appfusion.core.simulate.session import VirtualKinect
+
+    plan = {"preset": "three-materials", "seed": 5, "noise": 2.5}
+    default = VirtualKinect("three-materials", 5, 8)
+    with randomised_simulator(plan):
+        vk = VirtualKinect("three-materials", 5, 8)
+    assert VirtualKinect("three-materials", 5, 8).depth_model == default.depth_model   # patched only while open
+    assert vk.depth_model.sigma_1m_m == pytest.approx(2.5 * default.depth_model.sigma_1m_m)
+    assert vk.ir_model.read_sigma == pytest.approx(2.5 * default.ir_model.read_sigma)
+    assert vk.rgb_model.read_sigma == pytest.approx(2.5 * default.rgb_model.read_sigma)
+    alphas = [c.alpha for c in vk.object.material.clusters]
+    assert plan["materials"] == [(c.alpha, round(c.rho_s_ir, 3)) for c in vk.object.material.clusters]
+    assert alphas != [c.alpha for c in default.object.material.clusters]
+    assert all(0.03 <= a <= 0.6 for a in alphas)
+    assert vk.groundtruth()["materials"][0].get("alpha", 0.0) in alphas + [0.0]
