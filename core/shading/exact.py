@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .environment import EnvTexels, env_texels
+from .fused import fused_sums
 
 CHUNK = 128
 
@@ -73,11 +74,9 @@ def _cosines(d_rows: tuple, v: jnp.ndarray) -> jnp.ndarray:
 
 
 def _weighted_sums(w: jnp.ndarray, l_cols: tuple) -> jnp.ndarray:
-    """w (c, T) against C columns l_cols (C x (T,)) -> (c, C), as one C-output reduction that
-    XLA fuses with w's producer (a dot would first write w out: 30 % of the kernel)."""
-    sums = jax.lax.reduce(tuple(w * col for col in l_cols), (np.float32(0),) * len(l_cols),
-                          lambda a, b: tuple(x + y for x, y in zip(a, b)), (1,))
-    return jnp.stack(sums, -1)
+    """w (c, T) against C columns l_cols (C x (T,)) -> (c, C): a fused reduction, since a
+    dot would first write w out (30 % of the kernel)."""
+    return jnp.stack(fused_sums(w * col for col in l_cols), -1)
 
 
 def specular_chunk(d_rows: tuple, l_cols: tuple, n: jnp.ndarray, wo: jnp.ndarray,
