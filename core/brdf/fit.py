@@ -22,10 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..shading.fused import fused_sums
 from . import hbsab
-from .ward import ward_lobe_h, ward_specular_and_jacobian
 
 ALPHA_MIN, ALPHA_MAX = 0.005, 2.0
+_EPS = 1e-12  # the clamp of :mod:`.ward`
 PEAK_CAP = 50.0  # the fitted lobe's peak may exceed the samples' range at most this many times
 
 
@@ -88,22 +89,45 @@ def diffuse_level(v: jnp.ndarray, mask: jnp.ndarray, cfg: FitConfig) -> jnp.ndar
     return jnp.where(n > 0, s[k], 0.0)
 
 
+def _lobe_factors(cos_h: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The alpha-free parts of :func:`.ward.ward_lobe_h` at wi = wo (cos_io = cos_h^2),
+    tan^2(theta_h) and 1 / (4 pi sqrt(cos_io)), so that f(alpha) = exp(-tan^2 / alpha^2)
+    / alpha^2 * root: computed once per fit instead of at every alpha tried."""
+    c2 = jnp.maximum(cos_h * cos_h, _EPS)
+    return jnp.maximum(1.0 - c2, 0.0) / c2, 1.0 / (4.0 * jnp.pi * jnp.sqrt(jnp.maximum(cos_h * cos_h, _EPS)))
+
+
 def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     s = samples(sums, cfg)
-    mask, w, v, cos_h = s["mask"], s["w"], s["v"], s["cos_h"]
+    mask, w, v = s["mask"], s["w"], s["v"]
     free = cfg.diffuse == "fit"
     d0 = diffuse_level(v, mask, cfg) if not free else jnp.float32(0.0)
     q = s["q"] if cfg.bistatic else jnp.ones_like(v)
-    cos_io = cos_h * cos_h
+    # (s^2, E): the subsample axis leads, so its mean is a sum of rows.
+    tan2, root = _lobe_factors(s["cos_h"].T)
+
+    def lobe(alpha):
+        inv_a2 = 1.0 / (alpha * alpha)
+        return jnp.exp(-tan2 * inv_a2) * inv_a2 * root
 
     def model(p):
-        m, J = ward_specular_and_jacobian(p[0], p[1], cos_h, cos_io)
-        # Parameters (alpha, rho_s, diffuse); the diffuse column is zero unless it is fitted.
-        J = jnp.concatenate([J.mean(-2) * q[:, None], jnp.full((v.shape[0], 1), float(free))], -1)
-        return p[2] + m.mean(-1) * q, J
+        """Model (E,) and its Jacobian as columns (alpha, rho_s, diffuse), each (E,); the
+        diffuse column is zero unless it is fitted. d f / d alpha = f (2 tan^2 / alpha^3 - 2 / alpha)."""
+        f = lobe(p[0])
+        fm = f.mean(0) * q
+        d_alpha = (p[1] * f * (2.0 * tan2 / (p[0] ** 3) - 2.0 / p[0])).mean(0) * q
+        return p[2] + p[1] * fm, (d_alpha, fm, jnp.full(v.shape, float(free)))
 
-    def cost(p):
-        return jnp.sum(w * jnp.where(mask, v - model(p)[0], 0.0) ** 2)
+    fixed = jnp.diag(jnp.array([0.0, 0.0, 0.0 if free else 1.0]))
+
+    def normal_eq(p):
+        """J^T W J + fixed (3, 3), J^T W r (3,) and the cost sum W r^2 at p, as one fused reduction."""
+        m, J = model(p)
+        r = jnp.where(mask, v - m, 0.0)
+        pairs = [(k, l) for k in range(3) for l in range(k, 3)]
+        got = fused_sums([w * J[k] * J[l] for k, l in pairs] + [w * Jk * r for Jk in J] + [w * r * r])
+        A = jnp.zeros((3, 3)).at[tuple(zip(*pairs))].set(jnp.stack(got[:6]))
+        return A + jnp.triu(A, 1).T + fixed, jnp.stack(got[6:9]), got[9]
 
     # A lobe may peak above the highest sample (saturated peaks are masked) but not by
     # orders of magnitude: that would be a spike fitted to a single entry.
@@ -116,10 +140,10 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     # Start from the best of a grid in alpha, rho_s (and a free diffuse) in closed form:
     # they enter linearly.
     alpha_grid = jnp.asarray(np.geomspace(0.01, 1.5, cfg.grid), jnp.float32)
-    f_grid = ward_lobe_h(alpha_grid[:, None, None], cos_h, cos_io).mean(-1) * q
+    f_grid = lobe(alpha_grid[:, None, None]).mean(1) * q
     vm = jnp.where(mask, v, 0.0)
-    sff, sf = jnp.sum(w * f_grid * f_grid, -1), jnp.sum(w * f_grid, -1)
-    svf, sv, s1 = jnp.sum(w * vm * f_grid, -1), jnp.sum(w * vm), jnp.maximum(jnp.sum(w), 1e-30)
+    sff, sf, svf = fused_sums([w * f_grid * f_grid, w * f_grid, w * vm * f_grid])
+    sv, s1 = jnp.sum(w * vm), jnp.maximum(jnp.sum(w), 1e-30)
     if free:
         det = sff * s1 - sf * sf
         rho_g = jnp.where(det > 0, (svf * s1 - sf * sv) / jnp.where(det > 0, det, 1.0), 0.0)
@@ -131,27 +155,22 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     c_grid = jnp.sum(w * (vm - d_g[:, None] - rho_g[:, None] * f_grid) ** 2 * mask, -1)
     k0 = jnp.argmin(c_grid)
     p0 = jnp.stack([alpha_grid[k0], rho_g[k0], d_g[k0]])
-    fixed = jnp.diag(jnp.array([0.0, 0.0, 0.0 if free else 1.0]))
-
-    def normal_eq(p):
-        m, J = model(p)
-        Jw = J * w[:, None]
-        return Jw.T @ J + fixed, Jw.T @ jnp.where(mask, v - m, 0.0)
 
     def lm_step(_, state):
-        p, lam, c = state
-        A, g = normal_eq(p)
+        # The normal equations at p ride along: each iteration evaluates the model once, at pn.
+        p, lam, c, A, g = state
         dp = jnp.linalg.solve(A + lam * jnp.diag(jnp.diag(A) + 1e-30), g)
         # alpha stays in range and rho_s non-negative: a lobe is never fitted upside down.
         a_n = jnp.clip(p[0] + dp[0], ALPHA_MIN, ALPHA_MAX)
         pn = (p + dp).at[0].set(a_n).at[1].set(jnp.clip(p[1] + dp[1], 0.0, rho_cap(a_n)))
-        cn = cost(pn)
+        An, gn, cn = normal_eq(pn)
         better = jnp.isfinite(cn) & (cn < c)
-        return (jnp.where(better, pn, p), jnp.where(better, lam * 0.3, lam * 4.0), jnp.where(better, cn, c))
+        pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
+        return pick(pn, p), pick(lam * 0.3, lam * 4.0), pick(cn, c), pick(An, A), pick(gn, g)
 
-    p, _, c = jax.lax.fori_loop(0, cfg.iters, lm_step, (p0, jnp.float32(1e-3), cost(p0)))
+    A0, g0, c0 = normal_eq(p0)
+    p, _, c, A, _ = jax.lax.fori_loop(0, cfg.iters, lm_step, (p0, jnp.float32(1e-3), c0, A0, g0))
     n = jnp.sum(mask)
-    A, _ = normal_eq(p)
     n_par = 3 if free else 2
     cov = jnp.linalg.inv(A) * (c / jnp.maximum(n - n_par, 1))
     wsum = jnp.maximum(jnp.sum(w), 1e-30)
