@@ -188,12 +188,18 @@ def node_weights(tree: CutTree, leaf_w: np.ndarray) -> np.ndarray:
 
 
 def reliability(tree: CutTree, leaf_sums: np.ndarray, cfg: CutConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Per node: reliable (n,) bool and highlight coverage (n,) in [0, 1]."""
+    """Per node: reliable (n,) bool and highlight coverage (n,) in [0, 1].
+
+    Only the entries inside the highlight region and each leaf's total weight are summed
+    up the tree (an eighth of the buffers' weights at the default settings).
+    """
     res = int(round(leaf_sums.shape[1] ** 0.5))
-    w = node_weights(tree, leaf_sums[:, :, hbsab.W])
     region = highlight_region(res, cfg.broad_alpha, cfg.highlight_level)
-    cover = ((w > cfg.w_entry) @ region) / max(float(region.sum()), 1e-30)
-    return (w.sum(1) >= cfg.min_weight) & (cover >= cfg.min_coverage), cover
+    inside = np.flatnonzero(region > 0)
+    lw = leaf_sums[:, :, hbsab.W]
+    w = node_weights(tree, np.concatenate([lw[:, inside], lw.sum(1, keepdims=True)], 1))
+    cover = ((w[:, :-1] > cfg.w_entry).astype(np.float32) @ region[inside]) / max(float(region.sum()), 1e-30)
+    return (w[:, -1] >= cfg.min_weight) & (cover >= cfg.min_coverage), cover
 
 
 def cut_nodes(tree: CutTree, reliable: np.ndarray) -> np.ndarray:
@@ -243,21 +249,20 @@ class Clusters:
     messages: list[str] = field(default_factory=list)
 
 
-@partial(jax.jit, static_argnames=("n",))
-def _segment_sums(x: jnp.ndarray, seg: jnp.ndarray, n: int) -> jnp.ndarray:
-    return jax.ops.segment_sum(x, seg, num_segments=n, indices_are_sorted=True)
-
-
-def segment_sums(leaf_sums, seg: np.ndarray, n: int) -> np.ndarray:
-    """Sums (n, E, NCH) of leaf buffers (L, E, NCH) over sorted segment ids seg (L,)."""
-    return np.asarray(_segment_sums(jnp.asarray(leaf_sums), jnp.asarray(seg), n))
+def range_sums(leaf_sums: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Sums (n, E, NCH) of the leaf buffers (L, E, NCH) over the leaf ranges lo..hi-1 (n,),
+    one contiguous slab each (a cut's nodes), in a single pass over the buffers."""
+    out = np.empty((len(lo),) + leaf_sums.shape[1:], np.float32)
+    for j, (a, b) in enumerate(zip(lo, hi)):
+        leaf_sums[a:b].sum(0, out=out[j])
+    return out
 
 
 def _pad(n: int) -> int:
     return max(8, 1 << int(np.ceil(np.log2(max(n, 1)))))
 
 
-NODE_CHUNK = 32
+NODE_CHUNK = 16
 
 
 def node_fits(sums: np.ndarray, fit_cfg: FitConfig) -> dict[str, np.ndarray]:
@@ -294,18 +299,21 @@ def _percentile_diffuse(sums: jnp.ndarray, w_entry: float, sat_tol: float, perce
 
 def node_diffuse(sums: np.ndarray, nf: dict[str, np.ndarray], cfg: CutConfig, fit_cfg: FitConfig) -> np.ndarray:
     """Each node's diffuse level (n,): its fit's where that holds, else the robust percentile."""
-    n = len(sums)
-    pad = np.zeros((_pad(n),) + sums.shape[1:], np.float32)
-    pad[:n] = sums
-    pct = np.asarray(_percentile_diffuse(jnp.asarray(pad), float(cfg.w_entry), float(fit_cfg.sat_tol),
-                                         float(fit_cfg.percentile)))[:n]
-    return np.where(nf["ok"].astype(bool), nf["diffuse"], pct).astype(np.float32)
+    out = np.asarray(nf["diffuse"], np.float32).copy()
+    todo = np.flatnonzero(~nf["ok"].astype(bool))
+    if len(todo):
+        pad = np.zeros((_pad(len(todo)),) + sums.shape[1:], np.float32)
+        pad[:len(todo)] = sums[todo]
+        out[todo] = np.asarray(_percentile_diffuse(jnp.asarray(pad), float(cfg.w_entry), float(fit_cfg.sat_tol),
+                                                   float(fit_cfg.percentile)))[:len(todo)]
+    return out
 
 
 def cluster_sums(leaf_sums: np.ndarray, leaf_weights: np.ndarray, leaf_diffuse: np.ndarray | None = None
                  ) -> np.ndarray:
     """Pooled buffers (K, E, NCH) of clusters from leaf membership weights (L, K) (1 = whole
-    leaf), each leaf's diffuse level (L,) taken out first when given."""
+    leaf), each leaf's diffuse level (L,) taken out first when given. The "leaves" may be
+    any buffers that partition them, e.g. the cut's nodes."""
     L, E, C = leaf_sums.shape
     out = np.zeros((leaf_weights.shape[1], E, C), np.float32)
     for k in range(leaf_weights.shape[1]):
@@ -384,7 +392,7 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     cut = cut_nodes(tree, reliable)
     n_cut = len(cut)
     span = tree.leaf_hi[cut] - tree.leaf_lo[cut]
-    cut_sums = segment_sums(leaf_sums, np.repeat(np.arange(n_cut, dtype=np.int32), span), _pad(n_cut))[:n_cut]
+    cut_sums = range_sums(leaf_sums, tree.leaf_lo[cut], tree.leaf_hi[cut])
     # Quick fits only where they can hold: the reliable nodes (others keep ok = False and
     # take the percentile diffuse level).
     rel0 = np.flatnonzero(reliable[cut])
@@ -456,7 +464,9 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
             dst = np.flatnonzero(lost)
             for s0 in range(0, len(dst), 4096):
                 d = dst[s0:s0 + 4096]
-                dist2 = ((lc[d, None, :] - lc[None, src, :]) ** 2).sum(-1)
+                # Coordinate by coordinate: the (d, src, 3) temporary and its sum over a
+                # 3-long axis cost 10x more (same values).
+                dist2 = sum((lc[d, None, j] - lc[None, src, j]) ** 2 for j in range(3))
                 kn = min(cfg.vote, len(src))
                 near = np.argpartition(dist2, kn - 1, 1)[:, :kn]
                 votes = np.zeros((len(d), k))
@@ -474,7 +484,14 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     else:
         leaf_pool = np.ones(len(leaf_label), bool)
     leaf_pool = leaf_pool.astype(np.float32)
-    r = fit_clusters(leaf_sums, pool_weights(leaf_label, leaf_pool, k), fit_cfg, leaf_diffuse)
+    weights = pool_weights(leaf_label, leaf_pool, k)
+    # Pool the cut nodes' sums rather than the leaves' when every node's leaves share one
+    # weight (the usual case: the same sums, without another pass over all leaf buffers).
+    node_w = weights[tree.leaf_lo[cut]]
+    if np.array_equal(np.repeat(node_w, span, 0), weights):
+        r = fit_clusters(cut_sums, node_w, fit_cfg, diffuse if cfg.pool_diffuse else None)
+    else:
+        r = fit_clusters(leaf_sums, weights, fit_cfg, leaf_diffuse)
     ok = r["ok"].astype(bool) & (n_rel > 0)
     for j in np.flatnonzero(~ok):
         nodes = cut[leaf_label[tree.leaf_lo[cut]] == j]
