@@ -56,7 +56,8 @@ def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, 
     from ..core.session import Settings
     from ..core.simulate.session import simulate_recording
 
-    rec = root / f"{preset}-s{seed}.afrec"
+    # Quick and full sessions of a preset are different recordings: cache each under its own name.
+    rec = root / f"{preset}-s{seed}-{frames or 'full'}.afrec"
     if not (rec / "frames.jsonl").is_file():
         log(f"[evaluate] simulating {preset} (seed {seed})")
         simulate_recording(preset, rec, seed=seed, frames=frames, overwrite=True)
@@ -66,7 +67,7 @@ def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, 
     k = len(materials) if materials else 3
     settings = Settings(n_clusters=max(1, k), texture_size=512, seed=seed).validate()
     t0 = time.perf_counter()
-    report = batch.scan(str(rec), root / f"{preset}-s{seed}-asset", settings=settings, force=True,
+    report = batch.scan(str(rec), root / f"{preset}-s{seed}-{frames or 'full'}-asset", settings=settings, force=True,
                         render=False, log=lambda m: None, source=src)
     figures = _flatten(report.get("accuracy", {}))
     figures["scan_s"] = time.perf_counter() - t0

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from appfusion.core.geometry.fusion import FusionParams, KinectFusion
-from appfusion.core.geometry.icp import icp_point_to_plane, normal_map, vertex_map
+from appfusion.core.geometry.icp import anchor_terms, icp_point_to_plane, normal_map, vertex_map
 from appfusion.core.geometry.markers import fit_rigid
 from conftest import shared_path
 from test_geometry_scene import K_DEPTH, Scene, bunny_vertices_faces, look_at, orbit, render_depth
@@ -28,6 +28,34 @@ def test_normals_of_a_tilted_plane():
     ok = np.abs(n).sum(-1) > 0
     np.testing.assert_allclose(n[ok], np.tile(np.array([0.5, 0, -1]) / np.sqrt(1.25), (ok.sum(), 1)), atol=1e-3)
     assert K.shape == (3, 3)
+
+
+def test_anchor_offsets_and_jacobian_against_finite_differences():
+    rng = np.random.default_rng(3)
+    T = look_at([0.3, -0.4, 0.5], [0, 0, 0.05])
+    O = rng.normal(size=(4, 3)) * 0.02
+    D = rng.normal(size=(4, 3)) + [0, 0, 3]
+    D /= np.linalg.norm(D, axis=1, keepdims=True)
+    Y = rng.normal(size=(4, 3)) * 0.2
+    r, J = (np.asarray(a, np.float64) for a in anchor_terms(T, O, D, Y))
+    # r is the point's offset across its ray: orthogonal to the ray, and zero for a point on it.
+    e = D @ T[:3, :3].T
+    np.testing.assert_allclose((r * e).sum(1), 0, atol=1e-9)
+    on_ray = (O + 0.4 * D) @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(np.asarray(anchor_terms(T, O, D, on_ray)[0]), 0, atol=1e-9)
+
+    def moved(x):
+        w, v = x[:3], x[3:]
+        th = np.linalg.norm(w)
+        W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+        R = np.eye(3) + np.sin(th) / th * W + (1 - np.cos(th)) / th ** 2 * W @ W if th > 0 else np.eye(3)
+        D4 = np.eye(4)
+        D4[:3, :3], D4[:3, 3] = R, v
+        return np.asarray(anchor_terms(D4 @ T, O, D, Y)[0], np.float64)
+
+    h = 1e-6
+    J_fd = np.stack([(moved(h * np.eye(6)[k]) - moved(-h * np.eye(6)[k])) / (2 * h) for k in range(6)], -1)
+    np.testing.assert_allclose(J, J_fd, atol=1e-6)
 
 
 def test_icp_recovers_a_known_motion(scene):

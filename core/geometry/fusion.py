@@ -172,6 +172,12 @@ class KinectFusion:
             self._velocity = np.eye(4)
         return res
 
+    def place(self, T_world_cam: np.ndarray, reason: str) -> TrackResult:
+        """Set the pose from elsewhere (the markers) when alignment failed; motion restarts."""
+        self.T_world_cam = np.asarray(T_world_cam, np.float64).copy()
+        self._velocity = np.eye(4)
+        return TrackResult(True, self.T_world_cam.copy(), 0.0, 0.0, reason)
+
     def peek(self, depth_m: np.ndarray, T_guess: np.ndarray) -> TrackResult:
         """Align from ``T_guess`` without changing the tracker's state (to compare starts)."""
         return self._track_from(self._check_depth(depth_m), np.asarray(T_guess, np.float64))

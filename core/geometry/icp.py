@@ -74,16 +74,39 @@ def _so3_exp(w):
     return jnp.eye(3, dtype=w.dtype) + a * W + b * (W @ W)
 
 
-def _anchor_residuals(x, T, origin_src, dir_src, point_tgt):
-    """Distances (A, 3) from each known point (A, 3) to its ray after the increment
-    x = (rotation vector, translation) is applied on the left of T (4, 4)."""
+def _skew(v):
+    """(A, 3) vectors -> (A, 3, 3) cross-product matrices [v]x."""
     import jax.numpy as jnp
 
-    R = _so3_exp(x[:3])
-    o = (origin_src @ T[:3, :3].T + T[:3, 3]) @ R.T + x[3:]
-    e = dir_src @ (R @ T[:3, :3]).T
+    z = jnp.zeros_like(v[:, 0])
+    return jnp.stack([jnp.stack([z, -v[:, 2], v[:, 1]], -1),
+                      jnp.stack([v[:, 2], z, -v[:, 0]], -1),
+                      jnp.stack([-v[:, 1], v[:, 0], z], -1)], -2)
+
+
+def anchor_terms(T, origin_src, dir_src, point_tgt):
+    """Each known point's offset from its ray and its Jacobian.
+
+    T (4, 4) maps source to target coordinates; origin_src, dir_src (unit), point_tgt:
+    (A, 3). Returns r (A, 3), the part of (ray origin - point) across the ray, and
+    J (A, 3, 6), its derivative for an increment (rotation vector w, translation v)
+    applied on the left of T. With o the origin, e the direction (both moved by T) and
+    q = o - point: r = q - e (q.e), so dr = dq - de (q.e) - e (dq.e + q.de), where
+    dq = -[o]x w + v and de = -[e]x w.
+    """
+    import jax.numpy as jnp
+
+    o = origin_src @ T[:3, :3].T + T[:3, 3]
+    e = dir_src @ T[:3, :3].T
     q = o - point_tgt
-    return q - e * (q * e).sum(1, keepdims=True)
+    s = (q * e).sum(1)
+    r = q - e * s[:, None]
+    So, Se = _skew(o), _skew(e)
+    eT_So = jnp.einsum("ak,akj->aj", e, So)
+    qT_Se = jnp.einsum("ak,akj->aj", q, Se)
+    J_w = -So + s[:, None, None] * Se + e[:, :, None] * (eT_So + qT_Se)[:, None, :]
+    J_v = jnp.eye(3, dtype=T.dtype)[None] - e[:, :, None] * e[:, None, :]
+    return r, jnp.concatenate([J_w, J_v], 2)
 
 
 @partial(__import__("jax").jit, static_argnames=("n_iter",))
@@ -116,9 +139,7 @@ def _icp_level(src, tgt_v, tgt_n, K, T0, anchors, n_iter: int, outlier_m, huber_
         A = Jw.T @ J
         b = Jw.T @ r
         # Anchors: a share of the depth term's weight, split evenly over those given.
-        x0 = jnp.zeros(6, T.dtype)
-        ra = _anchor_residuals(x0, T, origin_src, dir_src, point_tgt)               # (A, 3)
-        Ja = jax.jacfwd(_anchor_residuals)(x0, T, origin_src, dir_src, point_tgt)   # (A, 3, 6)
+        ra, Ja = anchor_terms(T, origin_src, dir_src, point_tgt)
         da = jnp.sqrt((ra * ra).sum(1))
         hub = jnp.where(da < anchor_huber_m, 1.0, anchor_huber_m / jnp.maximum(da, 1e-12))
         wa = anchor_w * hub * anchor_share * wt.sum() / jnp.maximum(anchor_w.sum(), 1.0)
@@ -135,7 +156,7 @@ def _icp_level(src, tgt_v, tgt_n, K, T0, anchors, n_iter: int, outlier_m, huber_
 
     T = jax.lax.fori_loop(0, n_iter, step, T0)
     A, b, count, wsse, wsum = normal_eqs(T)
-    anchor_m = jnp.sqrt((_anchor_residuals(jnp.zeros(6, T.dtype), T, origin_src, dir_src, point_tgt) ** 2).sum(1))
+    anchor_m = jnp.sqrt((anchor_terms(T, origin_src, dir_src, point_tgt)[0] ** 2).sum(1))
     return T, A, count, wsse, wsum, anchor_m
 
 

@@ -78,13 +78,15 @@ class MarkerView:
         return cls(np.array([c.center_px for c in circles]).reshape(-1, 2),
                    np.array([c.area_px for c in circles], np.float64), K_img, T_depth_img)
 
-    def board(self, depth_m: np.ndarray, meta: dict, hint: np.ndarray | None, where: str):
+    def board(self, depth_m: np.ndarray, meta: dict, hint: np.ndarray | None, where: str,
+              predicted: bool = True):
         """T_board_depth (4, 4) from four or more circles and the depth map, or None.
 
-        With a hint (the expected T_board_depth), only the circles it predicts are tried."""
+        A hint (the expected T_board_depth) picks the labelling nearest to it; with
+        ``predicted``, only the circles it predicts are tried (the fast path while tracking)."""
         centers = self.centers_px
         hint_img = None if hint is None else hint @ self.T_depth_img
-        if hint_img is not None:
+        if hint_img is not None and predicted:
             centers = match_circles(centers, self.K_img, hint_img, meta["markers"], self.areas_px)[1]
         if len(centers) < 4:
             return None
@@ -174,7 +176,9 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
         need_board = T_board_W is None or lost_since is not None
         hint = None if T_board_W is None else T_board_W @ kf.T_world_cam
         view = MarkerView.of(grp, meta)
-        T_bd = view.board(depth_m, meta, hint, where) if need_board and view is not None else None
+        T_bd = None
+        if need_board and view is not None:
+            T_bd = view.board(depth_m, meta, hint, where, predicted=lost_since is None)
 
         if kf.n_integrated == 0 and not ids:
             # The first frame founds the model; the board frame is the world when it is seen.
@@ -209,6 +213,13 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
             if res.ok and T_bd is not None:
                 board_Ts.append(T_bd @ np.linalg.inv(res.T_world_cam))
                 T_board_W = mean_rigid(np.stack(board_Ts))
+        if not res.ok and T_board_W is not None and view is not None:
+            # Depth cannot be aligned (the view is mostly new, or the motion too fast), but
+            # the circles give the pose on their own: take it, and fuse from it.
+            if T_bd is None:
+                T_bd = view.board(depth_m, meta, T_board_W @ kf.T_world_cam, where, predicted=False)
+            if T_bd is not None:
+                res = kf.place(np.linalg.inv(T_board_W) @ T_bd, f"pose from the circles alone ({res.reason})")
 
         if res.ok:
             if lost_since is not None:

@@ -50,7 +50,9 @@ class VirtualKinect:
     """A simulated Kinect v1 session of a preset (a FrameSource).
 
     frames: about how many frames in all (every phase scaled alike); None for the
-    preset's default (about 400 for the scan presets).
+    preset's default (about 400 for the scan presets). Fewer frames make a shorter
+    scan, each phase the first part of its full sweep, not a sparser one: the tracker
+    sees the same motion between frames as in the full session.
     """
 
     def __init__(self, preset: str = DEFAULT_PRESET, seed: int = 0, frames: int | None = None,
@@ -98,10 +100,12 @@ class VirtualKinect:
             n = _scaled(plan.shots, factor)
             # The object phases are one continuous hand-held sweep; the mirror ball is its own.
             follow = start if plan.name != "environment" else None
-            poses = plan.orbit.poses(n, np.random.default_rng([self.seed, 3, k]), follow)
+            # A shorter phase is the first part of the full sweep; a longer one samples it finer.
+            m = max(n, plan.shots)
+            poses = plan.orbit.poses(m, np.random.default_rng([self.seed, 3, k]), follow)[:n]
             if plan.name != "environment":
                 start = plan.orbit.end_state(poses)
-            ts = timestamps(n, plan.orbit.duration_s(), t0)
+            ts = timestamps(m, plan.orbit.duration_s(), t0)[:n]
             for T, t in zip(poses, ts):
                 self.shots.append(Shot(len(self.shots), float(t), plan.name, plan.streams, T))
             t0 = float(ts[-1]) + PHASE_GAP_S
