@@ -33,7 +33,7 @@ from ..sphere_map import hemi_texel_solid_angles
 from .environment import EnvTexels, env_texels
 from .diffuse_table import diffuse_table, read_diffuse
 from .exact import chunked, specular_chunk, specular_sum, texel_rows
-from .sphere_lookup import bilinear_flat, pad_squares, tangent_frames
+from .sphere_lookup import bilinear_flat_uv, hemi_uv, pad_squares, tangent_frames
 
 N_RINGS = 4
 N_PER_RING = 8
@@ -112,7 +112,19 @@ def _interp(table: jnp.ndarray, co: jnp.ndarray) -> jnp.ndarray:
     return a + (b - a) * f
 
 
-def _sampled(flat, res, off, samples, alphas, albedo, n, wo, cluster):
+def sample_levels(samples: np.ndarray, alphas: np.ndarray, res0: int) -> np.ndarray:
+    """The part of each lobe sample's mip level that depends on the sample alone, (K, N):
+    0.5 log2(1 / (N pdf_h omega0)) + LEVEL_BIAS, with pdf_h the Ward half-vector density
+    and omega0 a texel of the finest level (2 x res0^2 texels)."""
+    ch = samples[..., 2].astype(np.float64)
+    a = np.asarray(alphas, np.float64)[:, None]
+    tan2 = (1.0 - ch * ch) / (ch * ch)
+    pdf_h = np.exp(-tan2 / (a * a)) / (np.pi * a * a * ch ** 3)
+    omega0 = 4.0 * np.pi / (2.0 * res0 ** 2)
+    return (0.5 * np.log2(1.0 / (samples.shape[1] * pdf_h * omega0)) + LEVEL_BIAS).astype(np.float32)
+
+
+def _sampled(flat, res, off, samples, levels, albedo, n, wo, cluster):
     """S by filtered importance sampling for n, wo (c, 3), cluster (c,) -> (c, 3)."""
     co = (n * wo).sum(-1)
     # Frame (e1, e2, n) with e1 along wo's tangential part: the lattice then turns with
@@ -127,17 +139,14 @@ def _sampled(flat, res, off, samples, alphas, albedo, n, wo, cluster):
     w = 2.0 * oh[..., None] * h - wo[:, None]
     ch = hl[..., 2]
     ci = 2.0 * oh * ch - co[:, None]
-    a = alphas[cluster][:, None]
-    tan2 = (1.0 - ch * ch) / (ch * ch)
-    pdf_h = jnp.exp(-tan2 / (a * a)) / (jnp.pi * a * a * ch ** 3)
-    pdf_w = pdf_h / jnp.maximum(4.0 * oh, 1e-6)
-    omega0 = 4.0 * jnp.pi / (2.0 * res[0].astype(jnp.float32) ** 2)
-    lev = jnp.clip(0.5 * jnp.log2(1.0 / (samples.shape[1] * pdf_w * omega0)) + LEVEL_BIAS,
-                   0.0, res.shape[0] - 1.0)
+    # The level whose texel matches the sample's share 1 / (N pdf_w) of the lobe, with
+    # pdf_w = pdf_h / (4 wo.h): the pdf_h part is per sample (sample_levels).
+    lev = jnp.clip(levels[cluster] + 0.5 * jnp.log2(jnp.maximum(4.0 * oh, 1e-6)), 0.0, res.shape[0] - 1.0)
     l0 = jnp.minimum(jnp.floor(lev).astype(jnp.int32), res.shape[0] - 2)
     fl = (lev - l0)[..., None]
-    L = (bilinear_flat(flat, res[l0], off[l0], w) * (1 - fl)
-         + bilinear_flat(flat, res[l0 + 1], off[l0 + 1], w) * fl)
+    uv, lower = hemi_uv(w), w[..., 2] < 0
+    L = (bilinear_flat_uv(flat, res[l0], off[l0], uv, lower) * (1 - fl)
+         + bilinear_flat_uv(flat, res[l0 + 1], off[l0 + 1], uv, lower) * fl)
     wt = jnp.where((ci > 0) & (oh > 0), jnp.sqrt(jnp.maximum(ci, 0.0) / jnp.maximum(co, 1e-6)[:, None])
                    * oh * ch ** 3, 0.0)
     # Self-normalised: the samples only average the radiance over the lobe; its exact
@@ -147,7 +156,7 @@ def _sampled(flat, res, off, samples, alphas, albedo, n, wo, cluster):
 
 
 @jax.jit
-def _specular(flat, res, off, samples, alphas, albedo, coarse_dirs, coarse_l_dw, n, wo, cluster,
+def _specular(flat, res, off, samples, levels, alphas, albedo, coarse_dirs, coarse_l_dw, n, wo, cluster,
               n_broad, n_rows):
     """S for rows sorted broad lobes first: rows < n_broad by the exact sum over the coarse
     level (coarse_dirs (T, 3), coarse_l_dw (T, 3)), rows n_broad..n_rows-1 sampled, the rest 0.
@@ -157,7 +166,7 @@ def _specular(flat, res, off, samples, alphas, albedo, coarse_dirs, coarse_l_dw,
     """
     coarse = chunked(partial(specular_chunk, *texel_rows(coarse_dirs, coarse_l_dw)), (n, wo, alphas[cluster]),
                      0, n_broad)
-    sampled = chunked(partial(_sampled, flat, res, off, samples, alphas, albedo), (n, wo, cluster),
+    sampled = chunked(partial(_sampled, flat, res, off, samples, levels, albedo), (n, wo, cluster),
                       n_broad, n_rows)
     return coarse + sampled
 
@@ -169,6 +178,7 @@ class FastIntegrator:
     res: jnp.ndarray        # (L,) level resolutions
     off: jnp.ndarray        # (L,) level offsets into flat
     samples: jnp.ndarray    # (K, N, 3) local half vectors per cluster
+    levels: jnp.ndarray     # (K, N) their mip level offsets, see sample_levels
     alphas: jnp.ndarray     # (K,)
     albedo: jnp.ndarray     # (K, N_COS) directional albedo of the lobe over cos_o in [0, 1]
     coarse: EnvTexels       # the COARSE_RES level, for broad lobes
@@ -176,7 +186,7 @@ class FastIntegrator:
 
     @property
     def nbytes(self) -> int:
-        return int(self.d_table.nbytes + self.flat.nbytes + self.samples.nbytes + self.albedo.nbytes
+        return int(self.d_table.nbytes + self.flat.nbytes + self.samples.nbytes + self.levels.nbytes + self.albedo.nbytes
                    + self.coarse.dirs.nbytes + self.coarse.radiance.nbytes + self.coarse.d_omega.nbytes)
 
     def diffuse(self, n: jnp.ndarray) -> jnp.ndarray:
@@ -197,7 +207,7 @@ class FastIntegrator:
         cap = max(256, 1 << max(m - 1, 0).bit_length())
         pad = ((0, cap - m), (0, 0))
         c = self.coarse
-        got = _specular(self.flat, self.res, self.off, self.samples, self.alphas, self.albedo,
+        got = _specular(self.flat, self.res, self.off, self.samples, self.levels, self.alphas, self.albedo,
                         c.dirs, c.radiance * c.d_omega[:, None], np.pad(n[order], pad),
                         np.pad(wo[order], pad), np.pad(cluster[order], (0, cap - m)), int(broad.sum()), m)
         out = np.empty((m, 3), np.float32)
@@ -216,7 +226,8 @@ def make_fast(env_squares: np.ndarray, alphas: np.ndarray) -> FastIntegrator:
     env = env_texels(env_squares)
     flat, res, off = env_pyramid(env_squares)
     a = np.asarray(alphas, np.float32)
+    samples = np.stack([lobe_samples(float(x)) for x in a])
     return FastIntegrator(diffuse_table(env), jnp.asarray(flat),
-                          jnp.asarray(res), jnp.asarray(off),
-                          jnp.asarray(np.stack([lobe_samples(float(x)) for x in a])), jnp.asarray(a),
+                          jnp.asarray(res), jnp.asarray(off), jnp.asarray(samples),
+                          jnp.asarray(sample_levels(samples, a, int(res[0]))), jnp.asarray(a),
                           jnp.asarray(np.stack([lobe_albedo(float(x), env) for x in a])), _coarse(env_squares))

@@ -59,13 +59,19 @@ def bilinear_flat(flat: jnp.ndarray, res, offset, d: jnp.ndarray) -> jnp.ndarray
     arrays broadcasting with d[..., 0] to read a different grid per direction, as a
     mip pyramid stored end to end does).
     """
+    return bilinear_flat_uv(flat, res, offset, hemi_uv(d), d[..., 2] < 0)
+
+
+def bilinear_flat_uv(flat: jnp.ndarray, res, offset, uv: jnp.ndarray, lower: jnp.ndarray) -> jnp.ndarray:
+    """:func:`bilinear_flat` at given square coordinates uv (..., 2) on face 1 where
+    ``lower`` (...) else face 0: several levels read at one direction share its uv."""
     res = jnp.asarray(res)
     w = res + 2
     # Padded coordinates: texel centre i sits at i + 1.
-    x = hemi_uv(d) * res[..., None] + 0.5
+    x = uv * res[..., None] + 0.5
     i0 = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, res[..., None])
     f = jnp.clip(x - i0, 0.0, 1.0)
-    base = offset + jnp.where(d[..., 2] < 0, w * w, 0) + i0[..., 1] * w + i0[..., 0]
+    base = offset + jnp.where(lower, w * w, 0) + i0[..., 1] * w + i0[..., 0]
     fu, fv = f[..., 0:1], f[..., 1:2]
     top = flat[base] * (1 - fu) + flat[base + 1] * fu
     bot = flat[base + w] * (1 - fu) + flat[base + w + 1] * fu
