@@ -100,15 +100,19 @@ class _Frames:
         depth_m = depth_to_metres(depth_fr.data, self.meta["depth"])
         idx, pix = project_visible(self.P, self.N, T_br, self.K_rgb, self.shape, depth_m=depth_m,
                                    K_depth=self.K_depth, T_cam_depth=self.T_rgb_depth, min_cos=self.min_cos)
-        L = self.lut[rgb8.reshape(-1, 3)[pix[:, 1] * rgb8.shape[1] + pix[:, 0]]]
+        codes = rgb8.reshape(-1, 3)[pix[:, 1] * rgb8.shape[1] + pix[:, 0]]
+        L = self.lut[codes]
         white = white_reference(rgb8, self.lut, T_br, self.K_rgb, self.meta["markers"])
         if white is None:
             return idx[:0], L[:0], L[:0], {"no_reference": len(idx), "saturated": 0}
-        ok = np.flatnonzero(L.max(1) < SATURATED)
+        # The look-up is monotone, so a sample's brightest channel is that of its largest code.
+        # Column by column: numpy reduces a 3-long axis 10x slower.
+        top = np.maximum(np.maximum(codes[:, 0], codes[:, 1]), codes[:, 2])
+        ok = np.flatnonzero(self.lut[top] < SATURATED)
         n_sat = len(idx) - len(ok)
         idx, L = idx[ok], L[ok] / white
         wo = T_br[:3, 3].astype(np.float32) - self.P[idx]
-        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+        wo /= np.sqrt(wo[:, 0] ** 2 + wo[:, 1] ** 2 + wo[:, 2] ** 2)[:, None]
         return idx, L, wo, {"no_reference": 0, "saturated": n_sat}
 
 
