@@ -280,13 +280,27 @@ def node_fits(sums: np.ndarray, fit_cfg: FitConfig) -> dict[str, np.ndarray]:
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
+def _padded(a: np.ndarray, cap: int) -> np.ndarray:
+    """a (n, ...) with zero rows appended up to cap: jitted calls see few shapes as the cut grows."""
+    out = np.zeros((cap,) + a.shape[1:], a.dtype)
+    out[:len(a)] = a
+    return out
+
+
+@partial(jax.jit, static_argnames=("w_entry", "sat_tol"))
+def _spec_buffers(sums: jnp.ndarray, diffuse: jnp.ndarray, w_entry: float, sat_tol: float):
+    a = hbsab.averages(sums)
+    mask = (a["w"] > w_entry) & (a["sat"] <= sat_tol)
+    return jnp.where(mask, a["v"] - diffuse[:, None], 0.0), jnp.where(mask, a["w"], 0.0)
+
+
 def spec_buffers(sums: np.ndarray, diffuse: np.ndarray, cfg: CutConfig, fit_cfg: FitConfig
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Buffers (n, E, NCH) less their diffuse levels (n,): averages x and weights wx, (n, E)."""
-    a = hbsab.averages(jnp.asarray(sums))
-    mask = (a["w"] > cfg.w_entry) & (a["sat"] <= fit_cfg.sat_tol)
-    x = jnp.where(mask, a["v"] - jnp.asarray(diffuse)[:, None], 0.0)
-    return np.asarray(x), np.asarray(jnp.where(mask, a["w"], 0.0))
+    n, cap = len(sums), _pad(len(sums))
+    x, wx = _spec_buffers(jnp.asarray(_padded(sums, cap)), jnp.asarray(_padded(diffuse, cap)),
+                          float(cfg.w_entry), float(fit_cfg.sat_tol))
+    return np.asarray(x)[:n], np.asarray(wx)[:n]
 
 
 @partial(jax.jit, static_argnames=("w_entry", "sat_tol", "percentile"))
@@ -302,8 +316,7 @@ def node_diffuse(sums: np.ndarray, nf: dict[str, np.ndarray], cfg: CutConfig, fi
     out = np.asarray(nf["diffuse"], np.float32).copy()
     todo = np.flatnonzero(~nf["ok"].astype(bool))
     if len(todo):
-        pad = np.zeros((_pad(len(todo)),) + sums.shape[1:], np.float32)
-        pad[:len(todo)] = sums[todo]
+        pad = _padded(sums[todo], _pad(len(todo)))
         out[todo] = np.asarray(_percentile_diffuse(jnp.asarray(pad), float(cfg.w_entry), float(fit_cfg.sat_tol),
                                                    float(fit_cfg.percentile)))[:len(todo)]
     return out
@@ -423,11 +436,7 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     else:
         feat, fw = x, wx
     cap = _pad(n_cut)
-    fp = np.zeros((cap, feat.shape[1]), np.float32)
-    fwp = np.zeros_like(fp)
-    fp[:n_cut], fwp[:n_cut] = feat, fw
-    validp = np.zeros(cap, bool)
-    validp[:n_cut] = rel
+    fp, fwp, validp = _padded(feat, cap), _padded(fw, cap), _padded(rel, cap)
     lab = np.zeros(n_cut, np.int64)
     c = np.zeros((1, feat.shape[1]), np.float32)
     m = np.zeros_like(c)
@@ -448,8 +457,9 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
         # centre's HBSAB being its Ward lobe when the features are fits.
         cb, cm = (centre_lobes(c[:, 0], c[:, 1] / cfg.rho_weight, res), np.ones((k, res * res), np.float32)) \
             if cfg.features == "fit" else (c, m)
-        lab_u, dist = kmeans.assign(jnp.asarray(x), jnp.asarray(wx), jnp.asarray(cb), jnp.asarray(cm))
-        lab_u, dist = np.asarray(lab_u), np.asarray(dist)
+        lab_u, dist = kmeans.assign(jnp.asarray(_padded(x, cap)), jnp.asarray(_padded(wx, cap)),
+                                    jnp.asarray(cb), jnp.asarray(cm))
+        lab_u, dist = np.asarray(lab_u)[:n_cut], np.asarray(dist)[:n_cut]
         lab[~rel] = lab_u[~rel]
 
     leaf_label = np.repeat(lab, span).astype(np.int32)
