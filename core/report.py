@@ -10,7 +10,9 @@ from . import accuracy
 
 # Targets the issues set, shown beside each figure.
 TARGETS = {
-    "ate_m": ("<=", 0.005), "surface_mean_m": ("<=", 0.002), "board_translation_m": ("<=", 0.002),
+    "ate_m": ("<=", 0.005), "surface_mean_m": ("<=", 0.002),
+    "board_frame_err_m": ("<=", 0.002), "board_frame_err_deg": ("<=", 0.5),
+    "ball_center_err_m": ("<=", 0.001), "ball_radius_rel_err": ("<=", 0.01), "environment_rel_rmse": ("<=", 0.10),
     "label_accuracy": (">=", 0.95), "alpha_rel_err_max": ("<=", 0.05),
     "rho_d_rmse_max": ("<=", 0.03), "rho_s_rel_err_max": ("<=", 0.15),
 }
@@ -70,6 +72,12 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
             if geo.board_found:
                 S = accuracy.board_symmetry(T_est, T_gt)
             out["ate_m"] = accuracy.ate_rmse_m(S @ T_est, T_gt, align=not geo.board_found)
+            if geo.board_found:
+                # The board frame's error: the rigid move that best lays the estimated camera path on the true one.
+                A = accuracy.align_rigid((S @ T_est)[:, :3, 3], T_gt[:, :3, 3])
+                out["board_frame_err_m"] = float(np.linalg.norm(A[:3, 3]))
+                out["board_frame_err_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(A[:3, :3]) - 1) / 2, -1, 1))))
+    out.update(environment_figures(results.get("environment"), gt, S))
     obj = _get(gt, "object")
     if obj is None or geo is None:
         return out
@@ -103,6 +111,38 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
                  if np.max(rs_true[t]) > 0]
         out["rho_s_rel_err"] = rel_s
         out["rho_s_rel_err_max"] = max(rel_s) if rel_s else None
+    return out
+
+
+def environment_figures(env, gt, S: np.ndarray) -> dict:
+    """The ball's centre and radius and the environment map's luminance against the truth.
+
+    The map is compared where it was seen, after the one global scale that white
+    calibration leaves free; S (4, 4) is the board's quarter turn found from the poses.
+    """
+    out: dict = {}
+    ball, env_true = _get(gt, "ball"), _get(gt, "environment")
+    if env is None or not np.isfinite(env.ball_center_board).all():
+        return out
+    if ball is not None:
+        c_true = np.asarray(ball["center_board_m"], np.float64)
+        out["ball_center_err_m"] = float(np.linalg.norm(S[:3, :3] @ env.ball_center_board - c_true))
+        out["ball_radius_rel_err"] = float(abs(env.ball_radius_m - ball["radius_m"]) / ball["radius_m"])
+    if env_true is not None:
+        from .sphere_map import equirect_to_squares
+
+        # The truth as the map's own resolution represents it, turned by the board's quarter
+        # turn (a roll of the equirectangular image): lamps are a few texels wide, so
+        # comparing texel means with point samples of the truth would be mostly aliasing.
+        k = int(round(np.degrees(np.arctan2(S[1, 0], S[0, 0])) / 90.0))
+        truth = np.roll(np.asarray(env_true, np.float32), -k * env_true.shape[1] // 4, axis=1)
+        seen = env.env_weight > 0
+        lum = np.array([0.2126, 0.7152, 0.0722])
+        Lt = equirect_to_squares(truth, env.env_squares.shape[1])[seen].astype(np.float64) @ lum
+        L = np.asarray(env.env_squares, np.float64)[seen] @ lum
+        if len(L) and (L * L).sum() > 0 and Lt.mean() > 0:
+            scale = (L * Lt).sum() / (L * L).sum()
+            out["environment_rel_rmse"] = float(np.sqrt(((scale * L - Lt) ** 2).mean()) / Lt.mean())
     return out
 
 

@@ -204,10 +204,18 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
             res = kf.track(depth_m, guess)
         else:
             # The sensor does not move when the streams switch, so a new phase tracks on.
-            anchors = None
+            anchors, guess = None, None
             if view is not None and T_board_W is not None:
-                anchors = view.anchors(meta["markers"], T_board_W, kf.predicted_pose())
-            res = kf.track(depth_m, anchors=anchors)
+                T_pred = kf.predicted_pose()
+                anchors = view.anchors(meta["markers"], T_board_W, T_pred)
+                if (anchors is None or len(anchors) < 2) and len(view.centers_px) >= 4:
+                    # The circles are not where the motion so far puts them (a fast turn that
+                    # depth alone would miss on a ball): start from the board they show.
+                    T_seen = view.board(depth_m, meta, T_board_W @ T_pred, where, predicted=False)
+                    if T_seen is not None:
+                        guess = np.linalg.inv(T_board_W) @ T_seen
+                        anchors = view.anchors(meta["markers"], T_board_W, guess)
+            res = kf.track(depth_m, guess, anchors=anchors)
             if res.ok and T_board_W is not None and 0 < len(board_Ts) < params.board_frames and view is not None:
                 T_bd = view.board(depth_m, meta, T_board_W @ res.T_world_cam, where)
             if res.ok and T_bd is not None:

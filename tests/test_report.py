@@ -1,0 +1,48 @@
+"""report.json's accuracy figures: known answers for the environment, ball and board-frame errors."""
+from __future__ import annotations
+
+import types
+
+import numpy as np
+
+from appfusion.core import report
+from appfusion.core.lighting.stage import EnvironmentResult
+from appfusion.core.simulate import environment as envmod
+from appfusion.core.sphere_map import equirect_to_squares
+
+
+def _env_result(squares: np.ndarray, center=(0.0, 0.0, 0.05), radius=0.05) -> EnvironmentResult:
+    return EnvironmentResult(squares, np.zeros((4, 8, 3), np.float32), np.ones(squares.shape[:3], np.float32),
+                             np.asarray(center, np.float64), radius, 0.0005, 10)
+
+
+def test_environment_and_ball_figures_against_the_truth():
+    truth = envmod.office(64)
+    gt = types.SimpleNamespace(environment=truth, ball={"center_board_m": [0.0, 0.0, 0.05], "radius_m": 0.05})
+    sq = equirect_to_squares(truth, 32)
+    same = report.environment_figures(_env_result(2.0 * sq), gt, np.eye(4))   # any global scale is free
+    assert same["environment_rel_rmse"] < 0.15 and same["ball_center_err_m"] == 0.0
+    # A map rotated a quarter turn about z is wrong, unless the board's own quarter turn says so.
+    Rz = np.eye(4)
+    Rz[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+    turned = equirect_to_squares(np.roll(truth, truth.shape[1] // 4, axis=1), 32)
+    wrong = report.environment_figures(_env_result(turned), gt, np.eye(4))["environment_rel_rmse"]
+    assert wrong > 3 * same["environment_rel_rmse"]
+    off = report.environment_figures(_env_result(sq, center=(0.003, 0.0, 0.054), radius=0.0505), gt, np.eye(4))
+    np.testing.assert_allclose([off["ball_center_err_m"], off["ball_radius_rel_err"]], [0.005, 0.01], rtol=1e-9)
+
+
+def test_board_frame_error_is_the_rigid_move_between_the_paths():
+    rng = np.random.default_rng(0)
+    T_gt = np.tile(np.eye(4), (30, 1, 1))
+    T_gt[:, :3, 3] = rng.normal(size=(30, 3)) * 0.3
+    a = np.radians(1.0)
+    M = np.eye(4)
+    M[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    M[:3, 3] = [0.001, 0.0, 0.002]
+    geo = types.SimpleNamespace(frame_ids=np.arange(30), T_board_depth=M @ T_gt, board_found=True)
+    gt = types.SimpleNamespace(poses={i: T_gt[i] for i in range(30)}, object=None, environment=None, ball=None)
+    fig = report.accuracy_figures({"geometry": geo}, gt, {})
+    assert abs(fig["board_frame_err_deg"] - 1.0) < 1e-6
+    np.testing.assert_allclose(np.linalg.norm(M[:3, 3]), np.linalg.norm((np.linalg.inv(M))[:3, 3]))
+    assert abs(fig["board_frame_err_m"] - np.linalg.norm(np.linalg.inv(M)[:3, 3])) < 1e-9
