@@ -205,18 +205,30 @@ def board_pose(circles_px: np.ndarray, K_img: np.ndarray, depth_m: np.ndarray, K
     if len(cand) < 4:
         raise MarkerError(f"{frame}: found {len(cand)} of the 4 white circles")
     D = np.asarray(depth_m, np.float32)
-    hd, wd = D.shape
-    vv, uu = np.mgrid[0:hd, 0:wd]
-    best = None
+    cand = cand[:8]
+    discs = _disc_points(cand, K_img, D, K_depth, T_di, r_m)
+    # Combinations whose rough 3-D centres (ray at each disc's median depth) cannot be the
+    # layout are skipped before any plane is fitted.
+    rough = {k: P[:, 2].mean() for k, P in discs.items()}
+    layout_d = np.sort(np.linalg.norm(L[:, None] - L[None], axis=2)[np.triu_indices(4, 1)])
+    best, misfit = None, None
     side = np.linalg.norm(L[0] - L[2])
-    for combo in combinations(range(min(len(cand), 8)), 4):
-        px = cand[list(combo)]
+    for combo in combinations(sorted(discs), 4):
+        C = np.array([_rays(cand[k], K_img)[0] * rough[k] for k in combo])
+        d = np.sort(np.linalg.norm(C[:, None] - C[None], axis=2)[np.triu_indices(4, 1)])
+        off = float(np.max(np.abs(d - layout_d) / layout_d))
+        if off > 0.25:
+            misfit = off if misfit is None else min(misfit, off)
+            continue
         try:
-            pose = _pose_from_four(px, K_img, D, K_depth, T_di, L, r_m, uu, vv, T_board_cam_hint)
+            pose = _pose_from_four(cand[list(combo)], K_img, [discs[k] for k in combo], T_di, L, T_board_cam_hint)
         except MarkerError:
             continue
         if best is None or pose.residual_m < best.residual_m:
             best = pose
+    if best is None and misfit is not None:
+        raise MarkerError(f"{frame}: the circles found do not match markers.centers_m (their spacing is "
+                          f"{misfit:.0%} off at best); check the layout in recording.json")
     if best is None:
         raise MarkerError(f"{frame}: no four circles with depth readings make a board")
     if best.residual_m > max(0.005, 0.03 * side):
@@ -225,23 +237,37 @@ def board_pose(circles_px: np.ndarray, K_img: np.ndarray, depth_m: np.ndarray, K
     return best
 
 
-def _pose_from_four(px, K_img, D, K_depth, T_di, L, r_m, uu, vv, hint) -> BoardPose:
-    rays_img = _rays(px, K_img)
-    # Circle centres on the depth grid (rough: at the depth of the median reading there).
-    z_guess = np.median(D[D > 0]) if (D > 0).any() else 1.0
-    P_img = rays_img * z_guess
-    P_dep = P_img @ T_di[:3, :3].T + T_di[:3, 3]
+def _disc_points(cand: np.ndarray, K_img, D, K_depth, T_di, r_m: float) -> dict[int, np.ndarray]:
+    """Depth-camera points (n, 3) in a disc of twice the circle radius around each
+    candidate centre (k, 2), keyed by candidate; candidates with too few readings are left out.
+
+    The centres are carried to the depth grid at the median depth of the frame (the
+    board fills most of it), close enough for a disc twice the circle's size.
+    """
+    z_guess = float(np.median(D[D > 0])) if (D > 0).any() else 1.0
+    P_dep = _rays(cand, K_img) * z_guess @ T_di[:3, :3].T + T_di[:3, 3]
     uv_d = P_dep[:, :2] / P_dep[:, 2:3] * [K_depth[0, 0], K_depth[1, 1]] + K_depth[:2, 2]
-    # Depth samples in a disc of twice the circle radius around each centre.
-    pts = []
-    for k in range(4):
-        rad_px = 2.0 * r_m * K_depth[0, 0] / z_guess
-        sel = ((uu - uv_d[k, 0]) ** 2 + (vv - uv_d[k, 1]) ** 2 <= rad_px ** 2) & (D > 0)
+    rad_px = 2.0 * r_m * K_depth[0, 0] / z_guess
+    hd, wd = D.shape
+    out = {}
+    for k, (cu, cv) in enumerate(uv_d):
+        c0, c1 = int(max(0, np.floor(cu - rad_px))), int(min(wd, np.ceil(cu + rad_px) + 1))
+        r0, r1 = int(max(0, np.floor(cv - rad_px))), int(min(hd, np.ceil(cv + rad_px) + 1))
+        if c0 >= c1 or r0 >= r1:
+            continue
+        v, u = np.mgrid[r0:r1, c0:c1]
+        d = D[r0:r1, c0:c1]
+        sel = ((u - cu) ** 2 + (v - cv) ** 2 <= rad_px ** 2) & (d > 0)
         if sel.sum() < 10:
-            raise MarkerError("no depth around a circle")
-        z = D[sel]
-        pts.append(np.stack([(uu[sel] - K_depth[0, 2]) / K_depth[0, 0] * z,
-                             (vv[sel] - K_depth[1, 2]) / K_depth[1, 1] * z, z], 1))
+            continue
+        z = d[sel]
+        out[k] = np.stack([(u[sel] - K_depth[0, 2]) / K_depth[0, 0] * z,
+                           (v[sel] - K_depth[1, 2]) / K_depth[1, 1] * z, z], 1)
+    return out
+
+
+def _pose_from_four(px, K_img, pts: list, T_di, L, hint) -> BoardPose:
+    rays_img = _rays(px, K_img)
     P = np.concatenate(pts)
     n, c, rms = _fit_plane(P)
     # One pass of outlier rejection (an object edge or a hand in a disc).
