@@ -357,11 +357,17 @@ def fit_clusters(leaf_sums: np.ndarray, leaf_weights: np.ndarray, fit_cfg: FitCo
     return fit_batch(cluster_sums(leaf_sums, leaf_weights, leaf_diffuse), cfg)
 
 
+@partial(jax.jit, static_argnames=("res",))
+def _centre_lobes(log_alpha: jnp.ndarray, log_rho: jnp.ndarray, res: int) -> jnp.ndarray:
+    h = hbsab.square_to_hemi(jnp.asarray(hbsab.entry_centres(res)))
+    return jnp.exp(log_rho)[:, None] * ward_retro(jnp.exp(log_alpha)[:, None], h[None])
+
+
 def centre_lobes(log_alpha: np.ndarray, log_rho: np.ndarray, res: int) -> np.ndarray:
     """The HBSAB (K, E) of Ward lobes rho_s f(alpha; h, h) at the entry centres."""
-    h = hbsab.square_to_hemi(jnp.asarray(hbsab.entry_centres(res)))
-    f = ward_retro(jnp.exp(jnp.asarray(log_alpha))[:, None], h[None])
-    return np.asarray(jnp.exp(jnp.asarray(log_rho))[:, None] * f, np.float32)
+    k = len(log_alpha)
+    got = _centre_lobes(kmeans._padk(log_alpha), kmeans._padk(log_rho), res)
+    return np.asarray(got, np.float32)[:k]
 
 
 def _where(tree: CutTree, nodes: np.ndarray) -> str:
@@ -369,6 +375,19 @@ def _where(tree: CutTree, nodes: np.ndarray) -> str:
     n = tree.mean_normal[nodes].mean(0)
     n = n / max(float(np.linalg.norm(n)), 1e-9)
     return (f"around ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}) m, facing ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f})")
+
+
+def _squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|a_i - b_j|^2 (n, m) for points a (n, 3), b (m, 3), coordinate by coordinate in place:
+    the (n, m, 3) temporary and its sum over a 3-long axis cost 5x more (same values)."""
+    out = np.subtract.outer(a[:, 0], b[:, 0])
+    out *= out
+    tmp = np.empty_like(out)
+    for j in (1, 2):
+        np.subtract.outer(a[:, j], b[:, j], out=tmp)
+        tmp *= tmp
+        out += tmp
+    return out
 
 
 def _match(prev: np.ndarray, new: np.ndarray, k: int, weight: np.ndarray) -> np.ndarray:
@@ -474,9 +493,7 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
             dst = np.flatnonzero(lost)
             for s0 in range(0, len(dst), 4096):
                 d = dst[s0:s0 + 4096]
-                # Coordinate by coordinate: the (d, src, 3) temporary and its sum over a
-                # 3-long axis cost 10x more (same values).
-                dist2 = sum((lc[d, None, j] - lc[None, src, j]) ** 2 for j in range(3))
+                dist2 = _squared_distances(lc[d], lc[src])
                 kn = min(cfg.vote, len(src))
                 near = np.argpartition(dist2, kn - 1, 1)[:, :kn]
                 votes = np.zeros((len(d), k))

@@ -16,6 +16,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 _BIG = 1e30
 
@@ -115,16 +116,20 @@ def _kmeans_from(x, wx, valid, c, m, active, iters):
     return _lloyd(x, wx, valid.astype(x.dtype), c, m, active, iters)
 
 
-def _padk(a: jnp.ndarray) -> jnp.ndarray:
-    return jnp.zeros((KMAX,) + a.shape[1:], a.dtype).at[: a.shape[0]].set(a)
+def _padk(a) -> np.ndarray:
+    """a (k, ...) with zero rows up to KMAX, on the host (eager jax ops cost a dispatch each)."""
+    a = np.asarray(a)
+    out = np.zeros((KMAX,) + a.shape[1:], a.dtype)
+    out[: a.shape[0]] = a
+    return out
 
 
 def kmeans_from(x: jnp.ndarray, wx: jnp.ndarray, valid: jnp.ndarray, c: jnp.ndarray, m: jnp.ndarray,
                 iters: int = 10) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """Lloyd iterations warm-started from centres c, masks m (k, E): labels, centres, masks, inertia."""
     k = c.shape[0]
-    c2, m2, lab, inertia = _kmeans_from(x, wx, valid, _padk(jnp.asarray(c)), _padk(jnp.asarray(m)),
-                                        jnp.arange(KMAX) < k, iters)
+    c2, m2, lab, inertia = _kmeans_from(x, wx, valid, _padk(c), _padk(m),
+                                        np.arange(KMAX) < k, iters)
     return lab, c2[:k], m2[:k], inertia
 
 
@@ -137,4 +142,4 @@ def _assign(x, wx, c, m, active):
 def assign(x: jnp.ndarray, wx: jnp.ndarray, c: jnp.ndarray, m: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Nearest centre (n,) and its distance (n,) (BIG where no entry overlaps)."""
     k = c.shape[0]
-    return _assign(x, wx, _padk(jnp.asarray(c)), _padk(jnp.asarray(m)), jnp.arange(KMAX) < k)
+    return _assign(x, wx, _padk(c), _padk(m), np.arange(KMAX) < k)
