@@ -52,19 +52,22 @@ def _scene(n_points: int):
 
 
 def _runs_ms(fn, reps):
-    """Milliseconds of ``reps`` calls after one warm-up."""
+    """Wall and CPU milliseconds (two lists) of ``reps`` calls after one warm-up. CPU time
+    is the process's, all threads (jax's and OpenCV's pools included): on a shared machine
+    it moves less with the load than wall time does."""
     fn()
-    ts = []
+    wall, cpu = [], []
     for _ in range(reps):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        ts.append(time.perf_counter() - t)
-    return [1e3 * t for t in ts]
+        wall.append(1e3 * (time.perf_counter() - t))
+        cpu.append(1e3 * (time.process_time() - c))
+    return wall, cpu
 
 
 def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(1024, 4096)) -> dict:
-    """Median ms of one frame's registration + calibration and histogram update (pass 1), and
-    of S + sums per (integrator, budget) (pass 2, the same registration excluded)."""
+    """Wall and CPU ms of one frame's registration + calibration and histogram update (pass 1),
+    and of S + sums per (integrator, budget) (pass 2, the same registration excluded)."""
     pts, nrm, T, meta, depth, rgb = _scene(n_points)
     src = types.SimpleNamespace(meta=meta)
     geo = types.SimpleNamespace(points_board=pts, normals_board=nrm, frame_ids=np.array([0]), T_board_depth=T[None])
@@ -77,7 +80,7 @@ def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(1024
     labels = (np.arange(n_points) % 3).astype(np.int32)
     r = {"n_points": n_points, "seen": len(idx), "reps": reps, "hist_mb": hist.nbytes / 1e6,
          "reg": _runs_ms(lambda: fr.samples(d_fr, c_fr), reps),
-         "hist": _runs_ms(lambda: hist.add(idx, L / D[idx]), reps), "pass2": {}}
+         "hist": _runs_ms(lambda: hist.add(idx, L / D[idx]), reps), "pass2": {}}  # each (wall, cpu)
     for name in integrators:
         integ = make_integrator(name, office(128), np.float32([0.05, 0.2, 0.5]))
         sums = RhoSSums.empty(3)
@@ -96,13 +99,14 @@ def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(1024
 def bench_frame(n_points: int, reps: int) -> None:
     r = measure_frame(n_points, reps)
     med = np.median
-    t_reg, t_hist = med(r["reg"]), med(r["hist"])
-    print(f"points {n_points}, seen in the frame {r['seen']}")
+    t_reg, t_hist = med(r["reg"][0]), med(r["hist"][0])
+    print(f"points {n_points}, seen in the frame {r['seen']} (medians, wall ms)")
     print(f"registration + calibration per frame: {t_reg:.1f} ms; histogram update: {t_hist:.1f} ms; "
           f"pass 1 frame: {t_reg + t_hist:.1f} ms; histogram memory {r['hist_mb']:.1f} MB")
-    for (name, budget), ts in r["pass2"].items():
+    for (name, budget), (ts, cs) in r["pass2"].items():
+        cpu = med(r["reg"][1]) + med(cs)
         print(f"pass 2, {name}, {budget} S samples per frame: S + sums {med(ts):.1f} ms; "
-              f"pass 2 frame: {t_reg + med(ts):.1f} ms")
+              f"pass 2 frame: {t_reg + med(ts):.1f} ms ({cpu:.1f} ms CPU)")
 
 
 def collect(quick: bool) -> list:
@@ -113,14 +117,16 @@ def collect(quick: bool) -> list:
     note = f"{r['n_points']} points, {r['seen']} seen, 640x480" + ("; quick: 3 repeats, fast only" if quick else "")
     M = lambda name, v, **kw: Metric(name, float(np.median(v)), "ms", min=min(v), max=max(v), runs=len(v),  # noqa: E731
                                      note=note, **kw)
-    out = [M("appearance: RGB pass 1 registration + calibration per frame", r["reg"]),
-           M("appearance: RGB pass 1 histogram update per frame", r["hist"]),
+    out = [M("appearance: RGB pass 1 registration + calibration per frame", r["reg"][0]),
+           M("appearance: RGB pass 1 histogram update per frame", r["hist"][0]),
            Metric("appearance: rho_d histogram memory", r["hist_mb"], "MB", note=note)]
-    for (name, budget), ts in r["pass2"].items():
+    for (name, budget), (ts, cs) in r["pass2"].items():
         # registration is shared by both passes; the pass-2 frame is registration + S + sums
-        frame = [a + b for a, b in zip(r["reg"], ts)]
+        frame = [a + b for a, b in zip(r["reg"][0], ts)]
+        cpu = [a + b for a, b in zip(r["reg"][1], cs)]
         out.append(M(f"appearance: RGB update per frame, {name} (pass 2, {budget} S samples)", frame,
-                     target="<= 10" if name == "fast" else None, extra={"s_and_sums_ms": float(np.median(ts))}))
+                     target="<= 10" if name == "fast" else None,
+                     extra={"s_and_sums_ms": float(np.median(ts)), "cpu_ms": float(np.median(cpu))}))
     return out
 
 

@@ -85,11 +85,13 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
     leaf_sums = np.asarray(sums)
     fc = FitConfig(w_min=2.0, diffuse="fit", bistatic=True)
     prev = None
-    ref = []
+    ref, ref_cpu = [], []
     for i in range(n_refresh):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         prev = brdf_cut.refresh(tree, leaf_sums, 4, cfg, fc, prev=prev, restart=(i == 0))
         ref.append((time.perf_counter() - t0) * 1e3)
+        # the process's CPU time, all threads: it moves less with a shared machine's load
+        ref_cpu.append((time.process_time() - c0) * 1e3)
     t0 = time.perf_counter()
     brdf_cut.refresh(tree, leaf_sums, 4, cfg, fc, restart=True)
     fresh = (time.perf_counter() - t0) * 1e3
@@ -112,7 +114,7 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
            "per-point arrays": per_point / 2**20}
     return {"n_points": n_points, "n_frames": n_frames, "res": res, "channels": C, "n_leaves": tree.n_leaves,
             "n_nodes": tree.n_nodes, "min_leaf": cfg.min_leaf, "restarts": cfg.restarts, "tree_s": t_tree,
-            "seen": seen_n, "fuse_ms": fuse_ms[3:], "host_ms": host_ms[3:], "reg_ms": reg, "refresh_ms": ref[2:],
+            "seen": seen_n, "fuse_ms": fuse_ms[3:], "host_ms": host_ms[3:], "reg_ms": reg, "refresh_ms": ref[2:], "refresh_cpu_ms": ref_cpu[2:],
             "fresh_ms": fresh, "cut": len(prev.cut), "reliable": int(prev.cut_reliable.sum()),
             "fit_one_ms": fit_one, "fit_leaves_ms": fit_leaves, "mem_mb": mem}
 
@@ -127,7 +129,8 @@ def live(n_points: int = 100_000, n_frames: int = 40, res: int = 32) -> None:
     print(f" per-frame fusion (jitted scatter-add, after compile): median {med(r['fuse_ms']):.2f} ms "
           f"(host gather + padding {med(r['host_ms']):.2f} ms) [target <= 10 ms]")
     print(f" registration project_visible (geometry package): median {med(r['reg_ms']):.1f} ms")
-    print(f" cluster refresh, warm-started (after compile): median {med(r['refresh_ms']):.1f} ms; "
+    print(f" cluster refresh, warm-started (after compile): median {med(r['refresh_ms']):.1f} ms "
+          f"({med(r['refresh_cpu_ms']):.1f} ms CPU); "
           f"fresh k-means++ with {r['restarts']} restarts {r['fresh_ms']:.1f} ms; cut {r['cut']} nodes, "
           f"{r['reliable']} reliable [target <= 100 ms]")
     print(f" Ward fit: one buffer {med(r['fit_one_ms']):.2f} ms, 256 buffers batched "
@@ -148,7 +151,8 @@ def collect(quick: bool) -> list:
     return [M("brdf: IR fusion per frame", r["fuse_ms"], target="<= 10", extra={"host_ms": float(np.median(r["host_ms"]))}),
             M("brdf: IR host gather + padding per frame", r["host_ms"]),
             M("brdf: cluster refresh (warm-started)", r["refresh_ms"], target="<= 100",
-              extra={"fresh_ms": r["fresh_ms"], "cut_nodes": r["cut"]}),
+              extra={"fresh_ms": r["fresh_ms"], "cut_nodes": r["cut"],
+                     "cpu_ms": float(np.median(r["refresh_cpu_ms"]))}),
             M("brdf: Ward fit, one buffer", r["fit_one_ms"]),
             M("brdf: Ward fit, 256 buffers batched", r["fit_leaves_ms"]),
             Metric("brdf: memory of all IR buffers", sum(mem.values()), "MB", target="<= 256",
