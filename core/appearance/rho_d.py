@@ -48,8 +48,10 @@ class RhoDHistogram:
         b = ratio_bin(ratio)
         flat = self.counts.reshape(-1)
         fi = (idx[:, None] * 3 + np.arange(3)) * N_BINS + b
-        full = flat[fi] == np.iinfo(np.uint16).max
-        flat[fi] += (~full).astype(np.uint16)
+        # One gather and one scatter: each read of the 77 MB histogram misses the cache.
+        c = flat[fi]
+        c += c != np.iinfo(np.uint16).max
+        flat[fi] = c
         self.seen[idx] += 1
 
     def percentile(self, q: float = PERCENTILE) -> tuple[np.ndarray, np.ndarray]:
