@@ -197,7 +197,7 @@ class FastIntegrator:
         """S(n, wo; alpha[cluster]) for (M, 3), (M, 3), (M,) int -> (M, 3); 0 where n.wo <= 0.
 
         Rows are padded to a power of two (>= 256, few compiled shapes) after sorting the
-        broad lobes first; the pad rows are never computed.
+        broad lobes first; only the chunks holding real rows are computed.
         """
         n, wo = np.asarray(n, np.float32), np.asarray(wo, np.float32)
         cluster = np.asarray(cluster, np.int32)
