@@ -36,9 +36,9 @@ class Circle:
 @dataclass
 class BoardPose:
     T_board_cam: np.ndarray    # (4, 4)
-    centers_cam: np.ndarray    # (4, 3) metres, in the layout's order 1..4
+    centers_cam: np.ndarray    # (4, 3) metres, in the layout's order 1..4 (a circle not seen: from the fit)
     centers_px: np.ndarray     # (4, 2) col, row, in the layout's order
-    residual_m: float          # RMS of the rigid fit of the four centres
+    residual_m: float          # RMS of the rigid fit of the centres seen
     plane_rms_m: float         # RMS distance of the depth samples to the fitted plane
 
 
@@ -72,8 +72,9 @@ def _local_contrast(g: np.ndarray, blur_px: float, background_px: int) -> tuple[
     k = max(3, background_px // 4) | 1
     bg = cv2.morphologyEx(small, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     bg = cv2.resize(cv2.blur(bg, (3, 3)), (w, h), interpolation=cv2.INTER_LINEAR)
-    # A floor keeps the black background (and IR's dark areas) from dividing by ~0.
-    floor = 0.1 * float(np.median(gb)) + 1e-6
+    # A floor keeps the black background (and IR's dark areas) from dividing by ~0: the
+    # image is scaled to its 99.9th percentile, and sensor noise on black stays below 3 % of it.
+    floor = max(0.1 * float(np.median(gb)), 0.03)
     return gb, gb / np.maximum(bg, floor)
 
 
@@ -190,7 +191,8 @@ def board_pose(circles_px: np.ndarray, K_img: np.ndarray, depth_m: np.ndarray, K
                T_board_cam_hint: np.ndarray | None = None, frame: str = "") -> BoardPose:
     """Board pose from circle centres seen in one image and the depth map of the same instant.
 
-    circles_px: (k >= 4, 2) candidate centres (col, row) in the image with intrinsics K_img.
+    circles_px: (k >= 3, 2) candidate centres (col, row) in the image with intrinsics K_img;
+    four of them are used when four make a board, else three.
     depth_m: (Hd, Wd) metres on the depth grid (K_depth); T_depth_img (4, 4) maps the
     image camera's coordinates to the depth camera's (identity for IR; T_depth_rgb for RGB).
     Returns the pose of the image camera, T_board_cam. Raises MarkerError naming ``frame``.
@@ -202,39 +204,49 @@ def board_pose(circles_px: np.ndarray, K_img: np.ndarray, depth_m: np.ndarray, K
     L = np.concatenate([layout, np.zeros((4, 1))], 1)
     T_di = np.eye(4) if T_depth_img is None else np.asarray(T_depth_img, np.float64)
     cand = np.asarray(circles_px, np.float64)
-    if len(cand) < 4:
-        raise MarkerError(f"{frame}: found {len(cand)} of the 4 white circles")
+    if len(cand) < 3:
+        raise MarkerError(f"{frame}: found {len(cand)} of the 4 white circles (3 are needed)")
     D = np.asarray(depth_m, np.float32)
     cand = cand[:8]
     discs = _disc_points(cand, K_img, D, K_depth, T_di, r_m)
-    # Combinations whose rough 3-D centres (ray at each disc's median depth) cannot be the
-    # layout are skipped before any plane is fitted.
-    rough = {k: P[:, 2].mean() for k, P in discs.items()}
-    layout_d = np.sort(np.linalg.norm(L[:, None] - L[None], axis=2)[np.triu_indices(4, 1)])
+    # Combinations whose rough 3-D centres (ray at each disc's median depth) cannot be part
+    # of the layout are skipped before any plane is fitted.
+    rough = {k: _rays(cand[k], K_img)[0] * P[:, 2].mean() for k, P in discs.items()}
     best, misfit = None, None
     side = np.linalg.norm(L[0] - L[2])
-    for combo in combinations(sorted(discs), 4):
-        C = np.array([_rays(cand[k], K_img)[0] * rough[k] for k in combo])
-        d = np.sort(np.linalg.norm(C[:, None] - C[None], axis=2)[np.triu_indices(4, 1)])
-        off = float(np.max(np.abs(d - layout_d) / layout_d))
-        if off > 0.25:
-            misfit = off if misfit is None else min(misfit, off)
-            continue
-        try:
-            pose = _pose_from_four(cand[list(combo)], K_img, [discs[k] for k in combo], T_di, L, T_board_cam_hint)
-        except MarkerError:
-            continue
-        if best is None or pose.residual_m < best.residual_m:
-            best = pose
+    # Three circles and the plane fix the board as well as four (the right-angle corner
+    # names the rest); they are tried only when no four make a board (one hidden or out of view).
+    for size in (4, 3):
+        subsets = [np.sort(_pair_distances(L[list(j)])) for j in combinations(range(4), size)]
+        for combo in combinations(sorted(discs), size):
+            d = np.sort(_pair_distances(np.array([rough[k] for k in combo])))
+            off = min(float(np.max(np.abs(d - ref) / ref)) for ref in subsets)
+            if off > 0.25:
+                misfit = off if misfit is None else min(misfit, off)
+                continue
+            try:
+                pose = _pose_from_circles(cand[list(combo)], K_img, [discs[k] for k in combo], T_di, L,
+                                          T_board_cam_hint)
+            except MarkerError:
+                continue
+            if best is None or pose.residual_m < best.residual_m:
+                best = pose
+        if best is not None and best.residual_m <= max(0.005, 0.03 * side):
+            break
     if best is None and misfit is not None:
         raise MarkerError(f"{frame}: the circles found do not match markers.centers_m (their spacing is "
                           f"{misfit:.0%} off at best); check the layout in recording.json")
     if best is None:
-        raise MarkerError(f"{frame}: no four circles with depth readings make a board")
+        raise MarkerError(f"{frame}: no three or four circles with depth readings make a board")
     if best.residual_m > max(0.005, 0.03 * side):
         raise MarkerError(f"{frame}: the circles found do not match markers.centers_m "
                           f"(rigid-fit residual {best.residual_m * 1000:.1f} mm); check the layout in recording.json")
     return best
+
+
+def _pair_distances(P: np.ndarray) -> np.ndarray:
+    """The distances between each pair of points (k, 3), (k (k - 1) / 2,)."""
+    return np.linalg.norm(P[:, None] - P[None], axis=2)[np.triu_indices(len(P), 1)]
 
 
 def _disc_points(cand: np.ndarray, K_img, D, K_depth, T_di, r_m: float) -> dict[int, np.ndarray]:
@@ -266,7 +278,9 @@ def _disc_points(cand: np.ndarray, K_img, D, K_depth, T_di, r_m: float) -> dict[
     return out
 
 
-def _pose_from_four(px, K_img, pts: list, T_di, L, hint) -> BoardPose:
+def _pose_from_circles(px, K_img, pts: list, T_di, L, hint) -> BoardPose:
+    """The board from k = 3 or 4 circle centres px (k, 2) and the depth points around them."""
+    k = len(px)
     rays_img = _rays(px, K_img)
     P = np.concatenate(pts)
     n, c, rms = _fit_plane(P)
@@ -284,26 +298,37 @@ def _pose_from_four(px, K_img, pts: list, T_di, L, hint) -> BoardPose:
     if np.any(s <= 0):
         raise MarkerError("circle rays miss the board plane")
     C = rays_img * s[:, None]
-    # With c < 0 the normal points from the board toward the camera: the board's +z.
-    order = _ccw_order(C, n_img)
+    # With c < 0 the normal points from the board toward the camera: the board's +z. Any
+    # k corners of the layout are consecutive counter-clockwise, so, starting the detected
+    # circles' counter-clockwise order at the right one (after the gap, for three), the
+    # m-th is the layout's (shift + m)-th for one of four shifts.
+    ccw = _ccw_order(C, n_img)
     lay_order = _ccw_order(L, np.array([0.0, 0.0, 1.0]))
     cands = []
-    for shift in range(4):
-        idx = np.empty(4, int)
-        idx[lay_order] = order[np.roll(np.arange(4), shift)]
-        T_cam_board = fit_rigid(L, C[idx])
-        res = np.sqrt((((L @ T_cam_board[:3, :3].T + T_cam_board[:3, 3]) - C[idx]) ** 2).sum(1).mean())
-        cands.append((res, idx, np.linalg.inv(T_cam_board)))
+    for start in range(1 if k == 4 else k):
+        order = np.roll(ccw, -start)
+        for shift in range(4):
+            lab = lay_order[(shift + np.arange(k)) % 4]
+            T_cam_board = fit_rigid(L[lab], C[order])
+            res = np.sqrt((((L[lab] @ T_cam_board[:3, :3].T + T_cam_board[:3, 3]) - C[order]) ** 2).sum(1).mean())
+            cands.append((res, lab, order, T_cam_board))
     rmin = min(c[0] for c in cands)
     tied = [c for c in cands if c[0] <= rmin + 0.002]
     if hint is not None:
         Rh = np.asarray(hint)[:3, :3]
-        pick = max(tied, key=lambda c: np.trace(c[2][:3, :3].T @ Rh))
+        pick = max(tied, key=lambda c: np.trace(np.linalg.inv(c[3])[:3, :3].T @ Rh))
     else:
-        # Camera on the board's -y side: its board-frame position has the most negative y.
-        pick = min(tied, key=lambda c: c[2][1, 3])
-    res, idx, T_board_cam = pick
-    return BoardPose(T_board_cam, C[idx], px[idx], float(res), float(rms))
+        # The depth camera on the board's -y side: its board-frame position has the most
+        # negative y. (The depth camera's, not the image's: a colour camera 2.5 cm to its side
+        # sees the board from a few degrees off, enough to cross the rule's edge.)
+        pick = min(tied, key=lambda c: (np.linalg.inv(c[3]) @ np.linalg.inv(T_di))[1, 3])
+    res, lab, order, T_cam_board = pick
+    # All four centres in the layout's order: measured where seen, from the fit where not.
+    centers = L @ T_cam_board[:3, :3].T + T_cam_board[:3, 3]
+    centers[lab] = C[order]
+    uv = centers[:, :2] / centers[:, 2:3] * [K_img[0, 0], K_img[1, 1]] + K_img[:2, 2]
+    uv[lab] = px[order]
+    return BoardPose(np.linalg.inv(T_cam_board), centers, uv, float(res), float(rms))
 
 
 def match_circles(centers_px: np.ndarray, K_img: np.ndarray, T_board_cam: np.ndarray, markers_meta: dict,

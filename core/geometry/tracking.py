@@ -80,7 +80,7 @@ class MarkerView:
 
     def board(self, depth_m: np.ndarray, meta: dict, hint: np.ndarray | None, where: str,
               predicted: bool = True):
-        """T_board_depth (4, 4) from four or more circles and the depth map, or None.
+        """T_board_depth (4, 4) from three or more circles and the depth map, or None.
 
         A hint (the expected T_board_depth) picks the labelling nearest to it; with
         ``predicted``, only the circles it predicts are tried (the fast path while tracking)."""
@@ -88,7 +88,7 @@ class MarkerView:
         hint_img = None if hint is None else hint @ self.T_depth_img
         if hint_img is not None and predicted:
             centers = match_circles(centers, self.K_img, hint_img, meta["markers"], self.areas_px)[1]
-        if len(centers) < 4:
+        if len(centers) < 3:
             return None
         try:
             bp = board_pose(centers, self.K_img, depth_m, intrinsics(meta["depth"]), meta["markers"],
@@ -208,7 +208,7 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
             if view is not None and T_board_W is not None:
                 T_pred = kf.predicted_pose()
                 anchors = view.anchors(meta["markers"], T_board_W, T_pred)
-                if (anchors is None or len(anchors) < 2) and len(view.centers_px) >= 4:
+                if (anchors is None or len(anchors) < 2) and len(view.centers_px) >= 3:
                     # The circles are not where the motion so far puts them (a fast turn that
                     # depth alone would miss on a ball): start from the board they show.
                     T_seen = view.board(depth_m, meta, T_board_W @ T_pred, where, predicted=False)

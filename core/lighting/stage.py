@@ -110,7 +110,7 @@ def run_environment(ctx: StageContext) -> Generator[Progress, None, EnvironmentR
     K_rgb = intrinsics(meta["rgb"])
     T_depth_rgb = np.asarray(meta["rgb"]["T_depth_rgb"], np.float64)
     acc = EnvAccumulator(int(opt("res", 128)))
-    n_used, no_white = 0, []
+    n_used, no_white, n_clipped, n_ball = 0, [], 0, 0
     for fr in src.frames(phase="environment", streams=("rgb",)):
         T_bd = pose_at.get(round(fr.t, 6))
         if T_bd is None:
@@ -127,9 +127,15 @@ def run_environment(ctx: StageContext) -> Generator[Progress, None, EnvironmentR
         cal = calibrate(rgb, white)
         flat, refl, w = ball_pixels(T_br, K_rgb, rgb.shape[:2], fit.center, fit.radius_m)
         acc.add(refl, cal.reshape(-1, 3)[flat], w)
+        # A clipped pixel (a lamp) only bounds its radiance from below.
+        n_clipped += int((img.reshape(-1, 3)[flat].max(1) >= 254).sum())
+        n_ball += len(flat)
         n_used += 1
         yield Progress("environment", 0.5 + 0.49 * n_used / max(1, len(pose_at)),
                        f"frame {fr.i}: {len(flat)} ball pixels", preview={"n_frames": n_used})
+    if n_clipped > 0.01 * max(n_ball, 1):
+        ctx.warn(f"{n_clipped / n_ball:.0%} of the ball's pixels are clipped (the lamps): their radiance is only a "
+                 "lower bound; lower the RGB exposure for the mirror-ball capture")
     if no_white:
         ctx.warn(f"{len(no_white)} RGB frame(s) show no white circle and were left out: {no_white[:10]}")
     if n_used == 0:

@@ -32,8 +32,9 @@ class Renderer:
     """Renders shots of one scene for the cameras described by ``meta``."""
 
     def __init__(self, scene: Scene, meta: dict, lighting: EnvLighting | None, emitter_pattern: np.ndarray,
-                 depth_model: DepthModel, ir_model: IRModel, rgb_model: RGBModel):
+                 depth_model: DepthModel, ir_model: IRModel, rgb_model: RGBModel, rgb_exposure: float = 1.0):
         self.scene, self.meta, self.lighting = scene, meta, lighting
+        self.rgb_exposure = float(rgb_exposure)   # this phase's exposure, relative to the model's
         self.pattern = emitter_pattern
         self.depth_model, self.ir_model, self.rgb_model = depth_model, ir_model, rgb_model
         self.emitter_m = np.asarray(meta["emitter"]["position_in_depth_m"], np.float64)
@@ -161,5 +162,5 @@ class Renderer:
 
     def rgb(self, T_board_depth: np.ndarray, t: float, rng: np.random.Generator) -> RGBShot:
         L = self.radiance(T_board_depth, rng)
-        gain = self.rgb_model.gain(t)
+        gain = self.rgb_model.gain(t) * self.rgb_exposure
         return RGBShot(self.rgb_model.mosaic(L, gain, rng), L, gain)

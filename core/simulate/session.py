@@ -70,6 +70,15 @@ class VirtualKinect:
         self._cache: tuple[int, dict] | None = None
 
     # -- set-up ---------------------------------------------------------------------------
+    def _ball_exposure(self) -> float:
+        """The mirror-ball capture's exposure relative to the scan's, as the user guide asks:
+        lowered until the brightest lamp no longer clips (with the exposure's drift), but
+        not below an eighth, where the white circles would sink into the sensor's noise
+        (a sun stays clipped)."""
+        m = self.rgb_model
+        peak = float(np.max(self.environment)) * m.exposure * (1 + m.exposure_drift) * (1 + m.wb_drift)
+        return float(np.clip(0.9 / max(peak, 1e-9), 0.125, 1.0))
+
     def _models(self, lighting: EnvLighting | None, board: Board) -> None:
         rgb = RGBModel(phases=tuple(np.random.default_rng([self.seed, 4]).uniform(0, 2 * np.pi, 3)))
         if lighting is not None:
@@ -111,7 +120,8 @@ class VirtualKinect:
             t0 = float(ts[-1]) + PHASE_GAP_S
             scene = ball_scene if plan.name == "environment" else object_scene
             self._renderers[plan.name] = Renderer(scene, self.meta, self.lighting, self.emitter_pattern,
-                                                  self.depth_model, self.ir_model, self.rgb_model)
+                                                  self.depth_model, self.ir_model, self.rgb_model,
+                                                  self._ball_exposure() if plan.name == "environment" else 1.0)
 
     def _init_white_sheet(self, frames: int | None) -> None:
         phases = [{"name": "calibrate", "target": "white-sheet"}]

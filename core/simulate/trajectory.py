@@ -50,13 +50,13 @@ class Orbit:
 
         start: (azimuth rad, distance m, elevation deg) where the hand-held sensor already
         is, so a phase that follows another on the same object continues from there
-        (switching streams does not move the sensor); None starts on the board's -y side
-        (azimuth -135 to -45 degrees), as the user guide asks: the four circles look alike, so
-        the side a sweep starts from names them, and the environment and object sweeps
-        must agree.
+        (switching streams does not move the sensor); None starts in front of the board's
+        -y edge (azimuth -120 to -60 degrees), as the user guide asks: the four circles look
+        alike, so the side a sweep starts from names them, and the environment and object
+        sweeps must agree.
         """
         s = (np.arange(n) + 0.5) / max(n, 1)
-        a0 = rng.uniform(-0.75 * np.pi, -0.25 * np.pi)
+        a0 = rng.uniform(-2 * np.pi / 3, -np.pi / 3)
         ph = rng.uniform(0, 2 * np.pi, 12)
         if start is not None:
             az0, d0, el0 = start
