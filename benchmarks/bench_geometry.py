@@ -2,7 +2,7 @@
 
 Renders a short orbit of the Stanford bunny on the marker board (ray-cast stand-in
 scene of the tests) with depth and IR, then times the product's path per frame after a
-warm-up (``track_sequence``: circle detection, ray anchors, track, integrate), and the
+warm-up, with the tracking settings the stages use when the board is in view (``track_sequence``: circle detection, ray anchors, track, integrate), and the
 pieces of a frame: circle detection, model ray-cast, ICP, integration. Also times
 project_visible at 100k points. Prints medians.
 
@@ -19,7 +19,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from appfusion.core.geometry.fusion import FusionParams, KinectFusion  # noqa: E402
+from appfusion.core.geometry.fusion import ANCHORED_TRACKING, FusionParams, KinectFusion  # noqa: E402
 from appfusion.core.geometry.icp import icp_point_to_plane  # noqa: E402
 from appfusion.core.geometry.markers import detect_circles  # noqa: E402
 from appfusion.core.geometry.registration import project_visible  # noqa: E402
@@ -30,7 +30,8 @@ from test_geometry_scene import (K_DEPTH, Scene, SceneSource, bunny_vertices_fac
 
 def _pipeline_s(shots: list) -> list[float]:
     """Seconds per frame of ``track_sequence`` over the shots, frames 4.. (after compilation)."""
-    gen = track_sequence(SceneSource(meta(), shots), "geometry", ("geometry",), ("geometry",), FusionParams())
+    gen = track_sequence(SceneSource(meta(), shots), "geometry", ("geometry",), ("geometry",),
+                         FusionParams(**ANCHORED_TRACKING))
     ticks = []
     try:
         while True:
@@ -54,7 +55,7 @@ def measure(n: int = 40, proj_repeats: int = 20) -> dict:
     irs = [render_ir(sc, T) for T in poses]
     r = {"pipeline": _pipeline_s([("geometry", k / 30, {"depth": depth_mm(d), "ir": ir})
                                   for k, (d, ir) in enumerate(zip(depths, irs))])}
-    kf = KinectFusion(K_DEPTH, (480, 640), FusionParams(), poses[0])
+    kf = KinectFusion(K_DEPTH, (480, 640), FusionParams(**ANCHORED_TRACKING), poses[0])
     r.update({"detect": [], "track": [], "integrate": [], "raycast": [], "icp": [], "project": [], "params": kf.p})
     for k, d in enumerate(depths):
         t0 = time.perf_counter()

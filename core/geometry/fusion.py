@@ -48,6 +48,12 @@ class FusionParams:
     board_frames: int = 20             # board poses averaged into the board frame (one frame's is ~1-3 mm off)
 
 
+# With the circles anchoring each frame, tracking at a quarter of the resolution with fewer
+# steps leaves the ATE within 0.1 mm (three-materials 1.96 -> 1.99 mm, spot 2.36 -> 2.43 mm)
+# in half the time; depth alone (no board) drifts more at that resolution, so it keeps the defaults.
+ANCHORED_TRACKING = {"track_scale": 4, "iterations": (2, 3, 4)}
+
+
 @dataclass
 class TrackResult:
     ok: bool

@@ -15,7 +15,7 @@ from typing import Generator
 import numpy as np
 
 from ..session import Progress, StageContext
-from .fusion import FusionParams
+from .fusion import ANCHORED_TRACKING, FusionParams
 from .markers import box_mask, box_overflow, crop_mesh
 from .points import sample_points
 from .tracking import track_sequence
@@ -44,9 +44,10 @@ def run_geometry(ctx: StageContext) -> Generator[Progress, None, GeometryResult 
         yield Progress("geometry", 1.0, "no geometry phase in this recording", warnings=list(ctx.warnings))
         return None
     opt = lambda k, d: ctx.settings.option("geometry", k, d)  # noqa: E731
+    base = ANCHORED_TRACKING if "markers" in meta else {}
     params = FusionParams(voxel_m=float(opt("voxel_m", 0.003)), depth_max_m=float(opt("depth_max_m", 1.2)),
-                          track_scale=int(opt("track_scale", 2)),
-                          iterations=tuple(opt("iterations", FusionParams.iterations)))
+                          track_scale=int(opt("track_scale", base.get("track_scale", FusionParams.track_scale))),
+                          iterations=tuple(opt("iterations", base.get("iterations", FusionParams.iterations))))
     log = yield from track_sequence(src, "geometry", OBJECT_PHASES, ("geometry",), params)
     for w in log.warnings:
         ctx.warn(w)

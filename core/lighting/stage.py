@@ -20,7 +20,7 @@ import numpy as np
 
 from ..calib.depth import intrinsics
 from ..exr import read_exr, write_exr
-from ..geometry.fusion import FusionParams
+from ..geometry.fusion import ANCHORED_TRACKING, FusionParams
 from ..geometry.markers import box_mask, crop_mesh
 from ..geometry.sphere_fit import SphereFitError, fit_sphere
 from ..geometry.tracking import track_sequence
@@ -80,7 +80,7 @@ def run_environment(ctx: StageContext) -> Generator[Progress, None, EnvironmentR
                  "reuse an earlier capture with the option environment.reuse_exr")
         yield Progress("environment", 1.0, "no environment phase", warnings=list(ctx.warnings))
         return None
-    params = FusionParams(voxel_m=float(opt("voxel_m", 0.003)))
+    params = FusionParams(voxel_m=float(opt("voxel_m", 0.003)), **ANCHORED_TRACKING)
     log = yield from track_sequence(src, "environment", ("environment",), ("environment",), params)
     for w in log.warnings:
         ctx.warn(w)
