@@ -6,7 +6,7 @@ import pytest
 
 from conftest import shared_path
 from appfusion.core.geometry.markers import (MarkerError, board_pose, box_mask, box_overflow, crop_mesh,
-                                             detect_circles, fit_rigid)
+                                             detect_circles, fit_rigid, match_circles)
 from test_geometry_scene import (K_DEPTH, K_IR, K_RGB, T_DEPTH_RGB, Scene, bunny_vertices_faces, meta, orbit,
                                  render_depth, render_ir, render_rgb)
 
@@ -47,6 +47,47 @@ def test_board_pose_from_ir_and_depth_within_2mm_and_half_a_degree(scene, k):
     # Circle 1 really is the one at layout position 1.
     c1_board = bp.T_board_cam[:3, :3] @ bp.centers_cam[0] + bp.T_board_cam[:3, 3]
     np.testing.assert_allclose(c1_board[:2], MARKERS["centers_m"][0], atol=0.003)
+
+
+@pytest.mark.parametrize("hidden", [0, 2])
+def test_three_circles_and_the_plane_give_the_board(scene, hidden):
+    T = orbit(30, 0.6, 45)[7]
+    ir = render_ir(scene, T).astype(np.float32)
+    X = np.r_[MARKERS["centers_m"][hidden], 0.0, 1.0]
+    P = (np.linalg.inv(T) @ X)[:3]
+    u, v = (K_IR[:2, :2] @ (P[:2] / P[2]) + K_IR[:2, 2]).astype(int)
+    ir[max(0, v - 40):v + 40, max(0, u - 40):u + 40] = 20          # that circle hidden (a hand, the object)
+    circles = detect_circles(ir)
+    depth = render_depth(scene, T, noise_m_at_1m=0.003, rng=np.random.default_rng(1))
+    bp = board_pose(np.array([c.center_px for c in circles]), K_IR, depth, K_DEPTH, MARKERS,
+                    T_board_cam_hint=orbit(30, 0.6, 45)[6])
+    assert 1000 * np.linalg.norm(bp.T_board_cam[:3, 3] - T[:3, 3]) < 2.0
+    assert _angle_deg(bp.T_board_cam[:3, :3].T @ T[:3, :3]) < 0.5
+    # The hidden circle's centre comes from the fit, the others as measured.
+    c = bp.T_board_cam[:3, :3] @ bp.centers_cam[hidden] + bp.T_board_cam[:3, 3]
+    np.testing.assert_allclose(c[:2], MARKERS["centers_m"][hidden], atol=0.003)
+
+
+def test_matching_circles_to_a_predicted_pose(scene):
+    T = orbit(30, 0.6, 45)[6]   # (from view 3 the bunny cuts circle 2, which is then rightly left out)
+    circles = detect_circles(render_ir(scene, T))
+    C = np.array([c.center_px for c in circles])
+    A = np.array([c.area_px for c in circles])
+    labels, px = match_circles(C, K_IR, T, MARKERS, A)
+    assert list(labels) == [0, 1, 2, 3]
+    # Each matched centre lies on its circle's projection; a blob of half the disc's area
+    # (a circle cut by an edge: its centroid is shifted) is not taken.
+    X = np.c_[np.asarray(MARKERS["centers_m"]), np.zeros(4), np.ones(4)]
+    Pc = (np.linalg.inv(T) @ X.T).T[:, :3]
+    uv = Pc[:, :2] / Pc[:, 2:] * [K_IR[0, 0], K_IR[1, 1]] + K_IR[:2, 2]
+    np.testing.assert_allclose(px, uv, atol=1.0)
+    cut = A.copy()
+    cut[np.argmin(np.linalg.norm(C - uv[1], axis=1))] *= 0.5
+    assert 1 not in match_circles(C, K_IR, T, MARKERS, cut)[0]
+    # A pose a full circle spacing off matches nothing.
+    T_off = T.copy()
+    T_off[:3, 3] += T[:3, 0] * 0.3
+    assert len(match_circles(C, K_IR, T_off, MARKERS, A)[0]) == 0
 
 
 def test_board_pose_from_rgb_uses_the_rgb_camera(scene):
