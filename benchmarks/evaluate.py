@@ -78,6 +78,7 @@ def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, 
 def evaluate_sevenscenes(root: Path, log=print) -> dict:
     from ..appfusion_addon import batch
     from ..core.recording.importer import import_source
+    from ..core.session import Settings
 
     src = REPO.parent / "shared" / "data" / "real" / "7scenes-a"
     if not src.is_dir():
@@ -85,8 +86,11 @@ def evaluate_sevenscenes(root: Path, log=print) -> dict:
     rec = root / "7scenes-a.afrec"
     if not (rec / "frames.jsonl").is_file():
         import_source(src, rec)
+    # A room, not a tabletop: 1 cm voxels, a 4 m range and looser gates (as tests/test_geometry_fusion.py).
+    room = {"voxel_m": 0.01, "depth_max_m": 4.0, "depth_min_m": 0.3, "block_count": 40000,
+            "outlier_m": 0.1, "huber_m": 0.02, "max_rmse_m": 0.05}
     report = batch.scan(str(rec), root / "7scenes-a-asset", stages=["geometry"], force=True,
-                        render=False, log=lambda m: None)
+                        settings=Settings(options={"geometry": room}).validate(), render=False, log=lambda m: None)
     return {"sevenscenes_ate_m": report.get("accuracy", {}).get("ate_m")}
 
 

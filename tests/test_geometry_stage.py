@@ -96,3 +96,15 @@ def test_disparity_declared_as_millimetres_and_wrong_scale():
         depth_metres_checked(raw, {"encoding": "depth-mm"}, "frame 3")
     with pytest.raises(ValueError, match="median depth 0.070 m is outside"):
         depth_metres_checked(np.full((48, 64), 70, np.uint16), {"encoding": "depth-mm"}, "frame 4")
+
+
+def test_fusion_options_by_field_name_over_the_anchored_settings():
+    from appfusion.core.geometry.fusion import ANCHORED_TRACKING, FusionParams
+    from appfusion.core.geometry.stage import fusion_params
+
+    p = fusion_params({"voxel_m": 0.01, "depth_max_m": 4, "iterations": [3, 3]}, board_in_view=True)
+    assert (p.voxel_m, p.depth_max_m, p.iterations) == (0.01, 4.0, (3, 3))
+    assert p.track_scale == ANCHORED_TRACKING["track_scale"]
+    assert fusion_params({}, board_in_view=False).track_scale == FusionParams.track_scale
+    with pytest.raises(ValueError, match="option geometry.voxel_m='fine'"):
+        fusion_params({"voxel_m": "fine"}, board_in_view=False)

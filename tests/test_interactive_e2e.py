@@ -64,7 +64,10 @@ def test_stage_operators_leave_the_scan_in_blender(scanned, blender):
     assert len(pts.data.vertices) == n and {"af_preview", "af_coverage"} <= set(pts.data.color_attributes.keys())
     col = np.zeros(4 * n, np.float32)
     pts.data.color_attributes["af_preview"].data.foreach_get("color", col)
-    assert 0.02 < np.median(col.reshape(-1, 4)[:, :3]) < 0.9           # rho_d, not the grey placeholder
+    # rho_d where RGB saw the point, not the grey placeholder (a 40-frame scan covers part of the object).
+    rgb = col.reshape(-1, 4)[:, :3]
+    seen = rgb.max(1) > 0
+    assert seen.mean() > 0.1 and 0.02 < np.median(rgb[seen]) < 0.9, (seen.mean(), np.median(rgb[seen]))
     assert "AppFusionScan_surface" in blender.data.objects
     assert len(props.clusters) == props.n_clusters
     assert sum(c.count for c in props.clusters) == n

@@ -4,12 +4,13 @@ Every depth frame of the geometry, reflectance and albedo phases is tracked
 (``tracking.py``); only the geometry phase is integrated. The fused surface is cut to
 the capture box and sampled into the points of §4.1.
 
-Options (``ctx.settings.options["geometry"]``): voxel_m, depth_max_m, track_scale,
-iterations, box_z_min_m (board clearance, default 4 mm), smooth_radius_m.
+Options (``ctx.settings.options["geometry"]``): any FusionParams field (voxel_m,
+depth_max_m, track_scale, iterations, outlier_m, ...), box_z_min_m (board clearance,
+default 4 mm), smooth_radius_m.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Generator
 
 import numpy as np
@@ -36,6 +37,22 @@ class GeometryResult:
     lost_frame_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
+def fusion_params(options: dict, board_in_view: bool) -> FusionParams:
+    """FusionParams from a stage's options: any of its fields by name (a room-scale recording
+    wants 1 cm voxels and a 4 m range, say), over the anchored-tracking settings when the
+    recording has the board."""
+    base = dict(ANCHORED_TRACKING) if board_in_view else {}
+    for f in fields(FusionParams):
+        if f.name in options:
+            default = getattr(FusionParams, f.name)
+            try:
+                base[f.name] = tuple(int(v) for v in options[f.name]) if isinstance(default, tuple) \
+                    else type(default)(options[f.name])
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"option geometry.{f.name}={options[f.name]!r}: must be like {default!r}") from e
+    return FusionParams(**base)
+
+
 def run_geometry(ctx: StageContext) -> Generator[Progress, None, GeometryResult | None]:
     src, meta = ctx.source, ctx.source.meta
     phases = [p["name"] for p in meta.get("phases", [])]
@@ -44,10 +61,7 @@ def run_geometry(ctx: StageContext) -> Generator[Progress, None, GeometryResult 
         yield Progress("geometry", 1.0, "no geometry phase in this recording", warnings=list(ctx.warnings))
         return None
     opt = lambda k, d: ctx.settings.option("geometry", k, d)  # noqa: E731
-    base = ANCHORED_TRACKING if "markers" in meta else {}
-    params = FusionParams(voxel_m=float(opt("voxel_m", 0.003)), depth_max_m=float(opt("depth_max_m", 1.2)),
-                          track_scale=int(opt("track_scale", base.get("track_scale", FusionParams.track_scale))),
-                          iterations=tuple(opt("iterations", base.get("iterations", FusionParams.iterations))))
+    params = fusion_params(ctx.settings.options.get("geometry", {}), "markers" in meta)
     log = yield from track_sequence(src, "geometry", OBJECT_PHASES, ("geometry",), params)
     for w in log.warnings:
         ctx.warn(w)
