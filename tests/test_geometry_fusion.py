@@ -115,3 +115,20 @@ def test_7scenes_tracks_all_150_frames(sevenscenes_dir):
     A = fit_rigid(est, gt)
     ate = np.sqrt((np.linalg.norm(est @ A[:3, :3].T + A[:3, 3] - gt, axis=1) ** 2).mean())
     assert ate < 0.03, ate
+
+
+def test_ray_cast_at_a_quarter_resolution_is_the_same_every_time(scene):
+    # open3d 0.20's CPU ray cast with a range-map step of 8 on a 160-wide image differed from
+    # run to run by whole hits; anchored tracking casts at that size.
+    T = orbit(300, 0.6, 40, target=(0, 0, 0.06))[0]
+    d = render_depth(scene, T, 0.002, np.random.default_rng(0))
+    K4 = K_DEPTH.copy()
+    K4[:2] /= 4
+    casts = []
+    for _ in range(3):
+        kf = KinectFusion(K_DEPTH, (480, 640), FusionParams(), T)
+        kf.integrate(d)
+        casts.append(kf.raycast(T, K4, (120, 160)))
+    assert (casts[0] > 0).mean() > 0.5
+    np.testing.assert_array_equal(casts[0], casts[1])
+    np.testing.assert_array_equal(casts[0], casts[2])

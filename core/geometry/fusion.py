@@ -142,7 +142,11 @@ class KinectFusion:
         res = self.vbg.ray_cast(self._blocks, self._o3c.Tensor(K, self._o3c.float64),
                                 self._extrinsic(T_world_cam), w, h,
                                 ["depth", "index", "interp_ratio", "mask"], 1.0,
-                                self.p.depth_min_m, self.p.depth_max_m, wt, self.p.trunc_voxels, 8)
+                                self.p.depth_min_m, self.p.depth_max_m, wt, self.p.trunc_voxels,
+                                max(1, min(8, w // 80)))
+        # (The last argument, the ray cast's range-map step, keeps that map >= 80 columns: on a
+        # 160-wide image steps of 8 and 4 made open3d 0.20's result differ run to run, by whole
+        # hits; 2 and 1 did not, nor 8 on a 320-wide one.)
         depth = res["depth"].numpy()[..., 0]
         # open3d places the crossing between nearest-voxel samples, up to a voxel off
         # (biased toward the camera); one step on the trilinear TSDF there (a projective
