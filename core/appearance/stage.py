@@ -24,11 +24,11 @@ import numpy as np
 from ..calib.depth import depth_to_metres, intrinsics
 from ..geometry.registration import project_visible
 from ..kinect.decode import demosaic_grbg
+from ..lighting.white_calib import SATURATED, reference_white
 from ..session import Progress, StageContext
 from ..shading.integrator import make_integrator
 from .rho_d import RhoDHistogram
 from .rho_s import RhoSSums
-from .white_reference import SATURATED, white_reference
 
 STAGE = "albedo"
 
@@ -102,7 +102,7 @@ class _Frames:
                                    K_depth=self.K_depth, T_cam_depth=self.T_rgb_depth, min_cos=self.min_cos)
         codes = rgb8.reshape(-1, 3)[pix[:, 1] * rgb8.shape[1] + pix[:, 0]]
         L = self.lut[codes]
-        white = white_reference(rgb8, self.lut, T_br, self.K_rgb, self.meta["markers"])
+        white, _ = reference_white(rgb8, T_br, self.K_rgb, self.meta["markers"], lut=self.lut)
         if white is None:
             return idx[:0], L[:0], L[:0], {"no_reference": len(idx), "saturated": 0}
         # The look-up is monotone, so a sample's brightest channel is that of its largest code.

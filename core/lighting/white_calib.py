@@ -25,15 +25,20 @@ def circle_samples(markers_meta: dict, shrink: float = 0.6, n_ring: int = 6) -> 
     return np.concatenate([xy, np.zeros(xy.shape[:2] + (1,))], -1)
 
 
-def reference_white(rgb: np.ndarray, T_board_rgb: np.ndarray, K_rgb: np.ndarray, markers_meta: dict,
-                    min_samples: int = 20) -> tuple[np.ndarray | None, int]:
+SATURATED = 250 / 255   # a linear value at or above this is clipped, not a measurement
+
+
+def reference_white(img: np.ndarray, T_board_rgb: np.ndarray, K_rgb: np.ndarray, markers_meta: dict,
+                    min_samples: int = 20, lut: np.ndarray | None = None) -> tuple[np.ndarray | None, int]:
     """Mean colour of the circles in an RGB frame.
 
-    rgb: (H, W, 3) linear float; T_board_rgb (4, 4); K_rgb (3, 3).
+    img: (H, W, 3) linear float, or uint8 codes with ``lut`` (256,) their linear values in
+    [0, 1] (only the sampled codes are converted, and clipped samples, SATURATED, are left
+    out); T_board_rgb (4, 4); K_rgb (3, 3).
     Returns (white (3,) or None when no circle is in view, number of circles used).
     A circle counts when all of its samples land inside the image in front of the camera.
     """
-    h, w = rgb.shape[:2]
+    h, w = img.shape[:2]
     S = circle_samples(markers_meta)
     R, t = T_board_rgb[:3, :3], T_board_rgb[:3, 3]
     P = (S.reshape(-1, 3) - t) @ R
@@ -49,10 +54,16 @@ def reference_white(rgb: np.ndarray, T_board_rgb: np.ndarray, K_rgb: np.ndarray,
     for k in range(len(S)):
         if ok[k].all() and ok[k].sum() >= min_samples:
             sel = slice(k * S.shape[1], (k + 1) * S.shape[1])
-            vals.append(rgb[v[sel], u[sel]].reshape(-1, 3))
+            x = img[v[sel], u[sel]].reshape(-1, 3)
+            if lut is not None:
+                x = lut[x]
+                x = x[x.max(1) < SATURATED]
+            if len(x):
+                vals.append(x)
     if not vals:
         return None, 0
-    return np.concatenate(vals).mean(0), len(vals)
+    white = np.concatenate(vals).mean(0)
+    return (white, len(vals)) if np.all(white > 1e-4) else (None, 0)
 
 
 def calibrate(rgb: np.ndarray, white: np.ndarray) -> np.ndarray:
