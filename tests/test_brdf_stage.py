@@ -9,21 +9,11 @@ from appfusion.core.brdf.stage import ReflectanceResult, run_reflectance
 from appfusion.core.calib.stage import run_calibrate
 from appfusion.core.frames import Frame
 from appfusion.core.session import Settings, StageContext
+from test_geometry_scene import look_at
 
 K_D = [[580.0, 0, 319.5], [0, 580.0, 239.5], [0, 0, 1]]
 K_IR = [[580.0, 0, 319.5], [0, 580.0, 243.5], [0, 0, 1]]
 R_M = 0.06
-
-
-def _look_at(eye):
-    z = -eye / np.linalg.norm(eye)
-    x = np.cross(z, [0, 0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], 1)
-    T[:3, 3] = eye
-    return T
 
 
 class SphereSource:
@@ -38,7 +28,7 @@ class SphereSource:
         for k in range(n_pairs):
             az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(20, 80))
             eye = 0.45 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-            self.poses.append(_look_at(eye))
+            self.poses.append(look_at(eye, np.zeros(3)))
 
     def _cast(self, T, K, h, w):
         v, u = np.mgrid[0:h, 0:w]

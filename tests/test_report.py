@@ -44,5 +44,4 @@ def test_board_frame_error_is_the_rigid_move_between_the_paths():
     gt = types.SimpleNamespace(poses={i: T_gt[i] for i in range(30)}, object=None, environment=None, ball=None)
     fig = report.accuracy_figures({"geometry": geo}, gt, {})
     assert abs(fig["board_frame_err_deg"] - 1.0) < 1e-6
-    np.testing.assert_allclose(np.linalg.norm(M[:3, 3]), np.linalg.norm((np.linalg.inv(M))[:3, 3]))
     assert abs(fig["board_frame_err_m"] - np.linalg.norm(np.linalg.inv(M)[:3, 3])) < 1e-9

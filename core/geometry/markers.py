@@ -366,11 +366,12 @@ def match_circles(centers_px: np.ndarray, K_img: np.ndarray, T_board_cam: np.nda
         want = np.pi * K_img[0, 0] * K_img[1, 1] * r_m ** 2 * cos_t * dist_m / np.maximum(P[:, 2], 1e-3) ** 3
         ratio = np.asarray(areas_px, np.float64)[None, :] / np.maximum(want[:, None], 1e-9)
         dist[np.abs(ratio - 1.0) > area_tolerance] = np.inf
-    labels, centres, used = [], [], set()
+    labels, centres, free = [], [], np.ones(len(C), bool)
     for k in np.argsort(dist.min(1)):
-        j = int(np.argmin(np.where([i in used for i in range(len(C))], np.inf, dist[k])))
-        if dist[k, j] <= gate and j not in used:
-            used.add(j)
+        d = np.where(free, dist[k], np.inf)
+        j = int(np.argmin(d))
+        if d[j] <= gate:
+            free[j] = False
             labels.append(int(k))
             centres.append(C[j])
     order = np.argsort(labels)

@@ -176,7 +176,7 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
         need_board = T_board_W is None or lost_since is not None
         hint = None if T_board_W is None else T_board_W @ kf.T_world_cam
         view = MarkerView.of(grp, meta)
-        T_bd = None
+        T_bd, T_seen = None, None     # the board from this frame's circles: as needed, or after a fast turn
         if need_board and view is not None:
             T_bd = view.board(depth_m, meta, hint, where, predicted=lost_since is None)
 
@@ -225,7 +225,8 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
             # Depth cannot be aligned (the view is mostly new, or the motion too fast), but
             # the circles give the pose on their own: take it, and fuse from it.
             if T_bd is None:
-                T_bd = view.board(depth_m, meta, T_board_W @ kf.T_world_cam, where, predicted=False)
+                T_bd = T_seen if T_seen is not None else \
+                    view.board(depth_m, meta, T_board_W @ kf.T_world_cam, where, predicted=False)
             if T_bd is not None:
                 res = kf.place(np.linalg.inv(T_board_W) @ T_bd, f"pose from the circles alone ({res.reason})")
 
