@@ -155,3 +155,50 @@ def test_manual_refinement_refits_without_rescanning():
         reassign(res, [0], 5)
     with pytest.raises(ValueError, match="point_ids"):
         reassign(res, [10**7], 0)
+
+
+def _lobe_buffer(alpha, max_deg, min_deg=0.0, rho_d=0.2, rho_s=0.5, noise=0.002, seed=0):
+    """One HBSAB (E, NCH) holding a Ward lobe (+ diffuse level and noise) at the entries whose
+    half vector lies between min_deg and max_deg off the normal."""
+    from appfusion.core.brdf.ward import ward_retro
+    rng = np.random.default_rng(seed)
+    c = hbsab.entry_centres(RES)
+    h = np.asarray(hbsab.square_to_hemi(jnp.asarray(c)))
+    deg = np.degrees(np.arccos(np.clip(h[:, 2], -1, 1)))
+    v = rho_d + rho_s * np.asarray(ward_retro(jnp.float32(alpha), jnp.asarray(h))) + rng.normal(0, noise, len(h))
+    w = np.where((deg >= min_deg) & (deg <= max_deg), 10.0, 0.0)
+    out = np.zeros((RES * RES, hbsab.NCH), np.float32)
+    out[:, hbsab.W], out[:, hbsab.WV], out[:, hbsab.WQ] = w, w * v, w
+    out[:, hbsab.WU], out[:, hbsab.WT] = w * c[:, 0], w * c[:, 1]
+    return out
+
+
+def test_profile_labels_tell_lobes_apart_from_their_tails():
+    fc = FitConfig(w_min=2.0, bistatic=False)
+    alphas = np.array([0.1, 0.35], np.float32)
+    # Samples 8-35 degrees off the normal only (no peak), each lobe with its own scale.
+    bufs = np.stack([_lobe_buffer(0.1, 35, 8, rho_s=0.8, seed=1), _lobe_buffer(0.35, 35, 8, rho_s=0.2, seed=2),
+                     _lobe_buffer(0.1, 85, 60, seed=3)])       # the last sees no highlight at all
+    lab, conf = brdf_cut.profile_labels(bufs, alphas, fc, w_entry=2.0)
+    assert list(lab[:2]) == [0, 1]
+    assert conf[0] > 20 and conf[1] > 20, conf
+    assert conf[2] < 5, conf
+    # One lobe: every buffer is it, with certainty; an empty buffer has no confidence.
+    lab1, conf1 = brdf_cut.profile_labels(np.concatenate([bufs, np.zeros_like(bufs[:1])]), alphas[:1], fc, 2.0)
+    assert np.all(lab1 == 0) and np.all(np.isinf(conf1[:3])) and conf1[3] == 0
+
+
+def test_split_units_partition_the_nodes_leaves():
+    P, N = _sphere(2000)
+    tree = brdf_cut.build_tree(P, N, brdf_cut.CutConfig(min_leaf=16))
+    nodes = np.array([tree.left[0], tree.right[tree.right[0]]])
+    units = brdf_cut.split_units(tree, nodes, 100)
+    size = tree.leaf_start[tree.leaf_hi] - tree.leaf_start[tree.leaf_lo]
+    assert np.all(size[units] <= 100)
+    assert np.all(np.diff(tree.leaf_lo[units]) > 0)
+    covered = np.concatenate([np.arange(tree.leaf_lo[u], tree.leaf_hi[u]) for u in units])
+    want = np.concatenate([np.arange(tree.leaf_lo[n], tree.leaf_hi[n]) for n in nodes])
+    assert np.array_equal(covered, want)
+    # Each unit is the largest that fits: its parent holds more than the cap.
+    parent = {int(c): p for p in range(tree.n_nodes) for c in (tree.left[p], tree.right[p]) if c >= 0}
+    assert all(size[parent[int(u)]] > 100 for u in units if int(u) not in nodes)

@@ -43,9 +43,14 @@ class CutConfig:
     each node's own diffuse level before pooling a cluster's buffers (diffuse albedo varies
     within a cluster, and an uneven pedestal reads as a broader lobe); unreliable: how
     unreliable cut nodes are labelled, "buffer" (the paper: nearest centre by L2 between
-    HBSABs) or "nearest" (each of their leaves takes the inverse-distance weighted
+    HBSABs), "nearest" (each of their leaves takes the inverse-distance weighted
     majority label of its ``vote`` nearest leaves of reliable nodes: a large unreliable
-    node, never seen near its highlight, can straddle materials); pool: which nodes' buffers a cluster's fit pools, "all" or "reliable"
+    node, never seen near its highlight, can straddle materials) or "profile" (needs fit
+    features: unreliable nodes are split into units of at most ``unit_points`` points;
+    a unit whose own samples tell the clusters' lobes apart, the second-best lobe fitting
+    worse by ``confident_chi`` in chi-square units of the best one's residual, takes the
+    best; the other units vote as with "nearest", from reliable and confident leaves);
+    pool: which nodes' buffers a cluster's fit pools, "all" or "reliable"
     (unreliable nodes add little highlight and may be mislabelled; with fit features also
     reliable nodes farther than pool_tol from their centre, which straddle materials);
     restarts, iters:
@@ -62,7 +67,9 @@ class CutConfig:
     features: str = "fit"
     rho_weight: float = 0.25
     pool_diffuse: bool = True
-    unreliable: str = "nearest"
+    unreliable: str = "profile"
+    unit_points: int = 400
+    confident_chi: float = 20.0
     pool: str = "reliable"
     pool_tol: float = 0.2
     vote: int = 12
@@ -73,8 +80,10 @@ class CutConfig:
     def __post_init__(self):
         if int(self.min_leaf) < 1:
             raise ValueError(f"CutConfig.min_leaf={self.min_leaf}: must be >= 1")
-        if self.unreliable not in ("buffer", "nearest"):
-            raise ValueError(f"CutConfig.unreliable={self.unreliable!r}: must be 'buffer' or 'nearest'")
+        if self.unreliable not in ("buffer", "nearest", "profile"):
+            raise ValueError(f"CutConfig.unreliable={self.unreliable!r}: must be 'buffer', 'nearest' or 'profile'")
+        if self.unreliable == "profile" and self.features != "fit":
+            raise ValueError("CutConfig.unreliable='profile' compares the clusters' fitted lobes: it needs features='fit'")
         if self.pool not in ("all", "reliable"):
             raise ValueError(f"CutConfig.pool={self.pool!r}: must be 'all' or 'reliable'")
         if self.features not in ("buffer", "fit"):
@@ -215,6 +224,21 @@ def cut_nodes(tree: CutTree, reliable: np.ndarray) -> np.ndarray:
     cut = np.flatnonzero(reach & ~expand)
     return cut[np.argsort(tree.leaf_lo[cut])]
 
+
+
+def split_units(tree: CutTree, nodes: np.ndarray, max_points: int) -> np.ndarray:
+    """Each node (n,) replaced by its largest descendants holding at most max_points points
+    (a leaf at worst): node ids (U,) in leaf order, covering the same leaves."""
+    size = tree.leaf_start[tree.leaf_hi] - tree.leaf_start[tree.leaf_lo]
+    out, todo = [], list(np.asarray(nodes, np.int64))
+    while todo:
+        nd = todo.pop()
+        if size[nd] <= max_points or tree.left[nd] < 0:
+            out.append(nd)
+        else:
+            todo += [tree.left[nd], tree.right[nd]]
+    out = np.asarray(out, np.int64)
+    return out[np.argsort(tree.leaf_lo[out])]
 
 # ---------------------------------------------------------------- clustering
 
@@ -370,6 +394,44 @@ def centre_lobes(log_alpha: np.ndarray, log_rho: np.ndarray, res: int) -> np.nda
     return np.asarray(got, np.float32)[:k]
 
 
+@partial(jax.jit, static_argnames=("w_entry", "sat_tol", "bistatic"))
+def _profile_ssr(sums: jnp.ndarray, alpha: jnp.ndarray, w_entry: float, sat_tol: float, bistatic: bool):
+    a = hbsab.averages(sums)
+    w = jnp.where((a["w"] > w_entry) & (a["sat"] <= sat_tol), a["w"], 0.0)
+    v = a["v"]
+    f = ward_retro(alpha[:, None, None], hbsab.square_to_hemi(a["uv"])[None])      # (K, U, E)
+    if bistatic:
+        f = f * a["q"][None]
+    s1, sv = w.sum(-1), (w * v).sum(-1)
+    sf, sff, sfv = (w * f).sum(-1), (w * f * f).sum(-1), (w * f * v).sum(-1)
+    det = s1 * sff - sf * sf
+    rho = jnp.maximum(jnp.where(det > 1e-12, (s1 * sfv - sf * sv) / jnp.where(det > 1e-12, det, 1.0), 0.0), 0.0)
+    d = (sv - rho * sf) / jnp.maximum(s1, 1e-12)
+    ssr = (w * (v - d[..., None] - rho[..., None] * f) ** 2).sum(-1)
+    return ssr.T, (w > 0).sum(-1)
+
+
+def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_entry: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Which of K Ward lobes alpha (K,) explains each buffer (U, E, NCH) best, each lobe with
+    its own free diffuse level and scale (weighted least squares, scale >= 0).
+
+    Returns labels (U,) and confidence (U,): how much worse the second-best lobe fits, in
+    units of the best fit's residual variance per entry (a chi-square difference; 0 when
+    the samples cannot tell the lobes apart, inf with one lobe).
+    """
+    u, k = len(sums), len(alpha)
+    a = np.ones(kmeans.KMAX, np.float32)
+    a[:k] = alpha
+    ssr, n = _profile_ssr(jnp.asarray(_padded(sums, _pad(u))), jnp.asarray(a), float(w_entry),
+                          float(fit_cfg.sat_tol), bool(fit_cfg.bistatic))
+    ssr, n = np.asarray(ssr, np.float64)[:u, :k], np.asarray(n)[:u]
+    best = ssr.min(1)
+    chi = (ssr - best[:, None]) / np.maximum(best / np.maximum(n - 2, 1), 1e-30)[:, None]
+    conf = np.sort(chi, 1)[:, 1] if k > 1 else np.full(u, np.inf)
+    return ssr.argmin(1), np.where(n > 2, conf, 0.0)
+
+
 def _where(tree: CutTree, nodes: np.ndarray) -> str:
     c = tree.centre[nodes].mean(0)
     n = tree.mean_normal[nodes].mean(0)
@@ -482,14 +544,21 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
         lab[~rel] = lab_u[~rel]
 
     leaf_label = np.repeat(lab, span).astype(np.int32)
-    leaf_rel = np.repeat(rel, span)
+    leaf_known = np.repeat(rel, span)
     if n_rel > 0:
         # Leaves of unreliable nodes that share no entry with any centre (or all of them,
-        # with unreliable="nearest") take the label of the nearest reliable leaf.
-        lost = np.repeat(~rel & ((dist >= 1e29) | (cfg.unreliable == "nearest")), span)
+        # with unreliable="nearest" or "profile") take the label of the nearest known leaf.
+        lost = np.repeat(~rel & ((dist >= 1e29) | (cfg.unreliable != "buffer")), span)
+        if cfg.unreliable == "profile" and lost.any():
+            units = split_units(tree, cut[~rel], cfg.unit_points)
+            lo, hi = tree.leaf_lo[units], tree.leaf_hi[units]
+            ulab, uconf = profile_labels(range_sums(leaf_sums, lo, hi), np.exp(c[:, 0]), fit_cfg, cfg.w_entry)
+            for a, b, j in zip(lo[uconf >= cfg.confident_chi], hi[uconf >= cfg.confident_chi],
+                               ulab[uconf >= cfg.confident_chi]):
+                leaf_label[a:b], leaf_known[a:b], lost[a:b] = j, True, False
         if lost.any():
             lc = tree.centre[tree.node_of_leaf]
-            src = np.flatnonzero(leaf_rel)
+            src = np.flatnonzero(leaf_known)
             dst = np.flatnonzero(lost)
             for s0 in range(0, len(dst), 4096):
                 d = dst[s0:s0 + 4096]
