@@ -78,6 +78,14 @@ def demosaic_grbg(mosaic: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(mosaic), cv2.COLOR_BayerGB2RGB)
 
 
+def grbg_channels(height: int, width: int) -> np.ndarray:
+    """The colour channel (0 R, 1 G, 2 B) each pixel of a GRBG mosaic holds, (H, W) uint8."""
+    ch = np.ones((height, width), np.uint8)
+    ch[0::2, 1::2] = 0
+    ch[1::2, 0::2] = 2
+    return ch
+
+
 def mosaic_grbg(rgb: np.ndarray) -> np.ndarray:
     """Sample an (H, W, 3) RGB image onto a GRBG mosaic, (H, W) same dtype."""
     out = np.empty(rgb.shape[:2], dtype=rgb.dtype)

@@ -17,33 +17,40 @@ from ..sphere_map import sphere_to_squares, squares_to_equirect, texel_index
 
 @dataclass
 class EnvAccumulator:
-    """Weighted sums over the 2 x R x R texels."""
+    """Weighted sums over the 2 x R x R texels, per colour channel: a raw Bayer pixel
+    adds to its own channel only, so no demosaicing blurs the ball's sharp reflections."""
 
     res: int = 128
-    sum_w: np.ndarray = field(default=None)       # (2 * R * R,)
+    sum_w: np.ndarray = field(default=None)       # (2 * R * R, 3)
     sum_wl: np.ndarray = field(default=None)      # (2 * R * R, 3)
 
     def __post_init__(self):
         n = 2 * self.res * self.res
         if self.sum_w is None:
-            self.sum_w = np.zeros(n, np.float64)
+            self.sum_w = np.zeros((n, 3), np.float64)
         if self.sum_wl is None:
             self.sum_wl = np.zeros((n, 3), np.float64)
 
     def add(self, directions: np.ndarray, radiance: np.ndarray, weight: np.ndarray) -> None:
-        """Directions (M, 3) board frame, radiance (M, 3), weight (M,)."""
+        """Directions (M, 3) board frame, radiance (M, 3), weight (M,) for every channel or
+        (M, 3) per channel (0 where a sample holds no value of that channel)."""
         face, uv = sphere_to_squares(directions)
         t = face * self.res * self.res + texel_index(uv, self.res)
-        self.sum_w += np.bincount(t, weight, len(self.sum_w))
+        w = np.broadcast_to(np.asarray(weight, np.float64).reshape(len(t), -1), (len(t), 3))
+        n = len(self.sum_w)
         for c in range(3):
-            self.sum_wl[:, c] += np.bincount(t, weight * radiance[:, c], len(self.sum_w))
+            self.sum_w[:, c] += np.bincount(t, w[:, c], n)
+            self.sum_wl[:, c] += np.bincount(t, w[:, c] * radiance[:, c], n)
 
     def squares(self) -> tuple[np.ndarray, np.ndarray]:
-        """(env (2, R, R, 3) float32 with unseen texels filled, weight (2, R, R) float32)."""
+        """(env (2, R, R, 3) float32, each channel's unseen texels filled from its seen ones,
+        weight (2, R, R) float32: the least of the channels' weights, 0 where one is unseen)."""
         R = self.res
-        w = self.sum_w.reshape(2, R, R)
-        mean = self.sum_wl.reshape(2, R, R, 3) / np.where(w > 0, w, 1)[..., None]
-        return np.stack([fill_holes(mean[f], w[f] > 0) for f in (0, 1)]).astype(np.float32), w.astype(np.float32)
+        w = self.sum_w.reshape(2, R, R, 3)
+        mean = self.sum_wl.reshape(2, R, R, 3) / np.where(w > 0, w, 1)
+        env = np.stack([np.concatenate([fill_holes(mean[f, ..., c:c + 1], w[f, ..., c] > 0) for c in range(3)], -1)
+                        for f in (0, 1)])
+        return env.astype(np.float32), w.min(-1).astype(np.float32)
 
 
 def fill_holes(img: np.ndarray, seen: np.ndarray) -> np.ndarray:

@@ -3,8 +3,11 @@
 The environment phase's depth is fused (``geometry.tracking``), the ball is cut out of
 the capture box above the board and replaced by its least-squares sphere; a fit residual
 above ``max_fit_rms_m`` rejects the capture. Every RGB frame of the phase is then posed
-from the depth frame of the same instant, white-calibrated on the circles (§4.2) and
-accumulated into the two-square map.
+from the depth frame of the same instant, moved onto the ball that frame's depth shows
+(``ball_in_depth``), white-calibrated on the circles (§4.2) and
+accumulated into the two-square map. A raw GRBG frame adds each pixel to its own channel
+only: bilinear demosaicing smears the ball's small, sharp reflections (a lamp) across
+neighbouring pixels and colours, which doubled the map's error.
 
 Options (``ctx.settings.options["environment"]``): reuse_exr (a ``*_squares.exr`` two-
 square image or an equirectangular EXR from an earlier capture on the same board: used
@@ -18,15 +21,16 @@ from typing import Generator
 
 import numpy as np
 
-from ..calib.depth import intrinsics
+from ..calib.depth import depth_to_metres, intrinsics
 from ..exr import read_exr, write_exr
 from ..geometry.fusion import ANCHORED_TRACKING, FusionParams
 from ..geometry.markers import box_mask, crop_mesh
 from ..geometry.sphere_fit import SphereFitError, fit_sphere
 from ..geometry.tracking import track_sequence
-from ..kinect.decode import demosaic_grbg
+from ..kinect.decode import demosaic_grbg, grbg_channels
 from ..session import Progress, StageContext
 from ..sphere_map import equirect_to_squares
+from .ball_in_depth import T_board_cam_on_ball, ball_points, ball_radius, fit_ball
 from .mirror_ball import EnvAccumulator, ball_pixels, equirect, squares_from_image, squares_image
 from .white_calib import calibrate, reference_white
 
@@ -64,6 +68,34 @@ def load_exr(path: str | Path, res: int = 128) -> EnvironmentResult:
 
 def _srgb_to_linear(x: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def _ball_per_frame(src, meta: dict, pose_at: dict, centre_board: np.ndarray, radius0_m: float,
+                    max_shift_m: float) -> Generator[Progress, None, tuple[dict, float]]:
+    """The ball's centre (3,) in each tracked depth frame's camera, by time, and the radius
+    (:func:`ball_in_depth.ball_radius`). A frame
+    whose fit lands farther than max_shift_m from where tracking puts the ball keeps its
+    tracked pose."""
+    K_d = intrinsics(meta["depth"])
+    c_h = np.r_[np.asarray(centre_board, np.float64), 1.0]
+    seen: list[tuple[float, np.ndarray, np.ndarray]] = []
+    free = []
+    for fr in src.frames(phase="environment", streams=("depth",)):
+        T_bd = pose_at.get(round(fr.t, 6))
+        if T_bd is None:
+            continue
+        c_pred = (np.linalg.inv(T_bd) @ c_h)[:3]
+        P = ball_points(depth_to_metres(fr.data, meta["depth"]), K_d, c_pred, radius0_m)
+        free.append(fit_ball(P, c_pred, radius0_m, free_radius=True))
+        seen.append((round(fr.t, 6), c_pred, P))
+        yield Progress("environment", 0.5, f"frame {fr.i}: ball in depth ({len(P)} pixels)")
+    radius_m = ball_radius(free, radius0_m)
+    out = {}
+    for t, c_pred, P in seen:
+        b = fit_ball(P, c_pred, radius_m)
+        if b is not None and np.linalg.norm(b.centre_m - c_pred) <= max_shift_m:
+            out[t] = b.centre_m
+    return out, radius_m
 
 
 def run_environment(ctx: StageContext) -> Generator[Progress, None, EnvironmentResult | None]:
@@ -107,15 +139,19 @@ def run_environment(ctx: StageContext) -> Generator[Progress, None, EnvironmentR
 
     # RGB frames, posed from the tracked depth frame of the same instant.
     pose_at = {round(t, 6): P for t, P in zip(log.times, log.T_board_depth())}
+    ball_at, radius_m = yield from _ball_per_frame(src, meta, pose_at, fit.center, fit.radius_m,
+                                                   float(opt("max_ball_shift_m", 0.01)))
     K_rgb = intrinsics(meta["rgb"])
     T_depth_rgb = np.asarray(meta["rgb"]["T_depth_rgb"], np.float64)
+    T_rgb_depth = np.linalg.inv(T_depth_rgb)
     acc = EnvAccumulator(int(opt("res", 128)))
     n_used, no_white, n_clipped, n_ball = 0, [], 0, 0
     for fr in src.frames(phase="environment", streams=("rgb",)):
         T_bd = pose_at.get(round(fr.t, 6))
         if T_bd is None:
             continue
-        img = demosaic_grbg(fr.data) if fr.data.ndim == 2 else fr.data
+        raw = fr.data.ndim == 2
+        img = demosaic_grbg(fr.data) if raw else fr.data
         rgb = img.astype(np.float32) / 255.0
         if meta["rgb"].get("transfer") == "srgb":
             rgb = _srgb_to_linear(rgb)
@@ -124,11 +160,24 @@ def run_environment(ctx: StageContext) -> Generator[Progress, None, EnvironmentR
         if white is None:
             no_white.append(fr.i)
             continue
-        cal = calibrate(rgb, white)
-        flat, refl, w = ball_pixels(T_br, K_rgb, rgb.shape[:2], fit.center, fit.radius_m)
-        acc.add(refl, cal.reshape(-1, 3)[flat], w)
+        c_depth = ball_at.get(round(fr.t, 6))
+        if c_depth is not None:
+            T_br = T_board_cam_on_ball(T_br, fit.center, T_rgb_depth[:3, :3] @ c_depth + T_rgb_depth[:3, 3])
+        flat, refl, w = ball_pixels(T_br, K_rgb, rgb.shape[:2], fit.center, radius_m)
+        if raw:
+            ch = grbg_channels(*fr.data.shape).reshape(-1)[flat]
+            code = fr.data.reshape(-1)[flat]
+            value = code.astype(np.float32) / 255.0
+            if meta["rgb"].get("transfer") == "srgb":
+                value = _srgb_to_linear(value)
+            cal = np.zeros((len(flat), 3), np.float32)
+            cal[np.arange(len(flat)), ch] = value / np.asarray(white, np.float32)[ch]
+            acc.add(refl, cal, w[:, None] * np.eye(3)[ch])
+        else:
+            code = img.reshape(-1, 3)[flat].max(1)
+            acc.add(refl, calibrate(rgb, white).reshape(-1, 3)[flat], w)
         # A clipped pixel (a lamp) only bounds its radiance from below.
-        n_clipped += int((img.reshape(-1, 3)[flat].max(1) >= 254).sum())
+        n_clipped += int((code >= 254).sum())
         n_ball += len(flat)
         n_used += 1
         yield Progress("environment", 0.5 + 0.49 * n_used / max(1, len(pose_at)),
@@ -143,7 +192,7 @@ def run_environment(ctx: StageContext) -> Generator[Progress, None, EnvironmentR
         yield Progress("environment", 1.0, "no usable RGB frame", warnings=list(ctx.warnings))
         return None
     sq, wt = acc.squares()
-    res = EnvironmentResult(sq, equirect(sq), wt, fit.center.astype(np.float64), float(fit.radius_m),
+    res = EnvironmentResult(sq, equirect(sq), wt, fit.center.astype(np.float64), float(radius_m),
                             float(fit.rms_m), int(n_used))
     yield Progress("environment", 1.0, f"environment from {n_used} frames, {(wt > 0).mean():.0%} of the sphere seen",
                    warnings=list(ctx.warnings))
