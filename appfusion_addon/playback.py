@@ -13,6 +13,10 @@ device that paces itself and records every frame anyway).
 never waits for the sensor. Every other ``frames()`` call (a second pass, a frame count)
 reads the inner source directly; for a live device, the recording it wrote once its stream
 has ended (while it streams there is nothing else to read).
+
+:meth:`FeedSource.end_stream` (a cancel) makes a consumer that is waiting for a frame raise
+:class:`StreamCancelled` rather than see the end of its frames, so a stage running in a
+worker thread stops at once without taking the cut-short stream for a finished capture.
 """
 from __future__ import annotations
 
@@ -24,8 +28,15 @@ from typing import Callable, Iterator
 
 from ..core.frames import Frame, FrameSource
 
-DEFAULT_CAPACITY = 16      # frames: about a quarter second of depth+video at 30 fps
+# Frames: about a second of depth+video at 30 fps (~40 MB), so that a stage absorbs one long
+# unit (a cluster refresh or a checkpoint, 0.1-0.5 s at 100k points) and catches up.
+DEFAULT_CAPACITY = 64
 FPS_WINDOW_S = 2.0
+
+
+class StreamCancelled(BaseException):
+    """The live stream was cancelled under its consumer (a BaseException, so that no stage's
+    ``except Exception`` takes it for bad data)."""
 
 
 @dataclass
@@ -36,6 +47,16 @@ class FeedStats:
     dropped: int = 0            # frames lost because the buffer was full
     delivered: int = 0          # frames handed to the stage
     recent: deque = field(default_factory=lambda: deque(maxlen=256))   # monotonic times of delivered depth
+    delivered_depth: int = 0
+    first_depth_t: float | None = None    # monotonic time the first / last depth frame was delivered
+    last_depth_t: float | None = None
+
+    def stream_fps(self) -> float:
+        """Depth frames delivered per second from the first to the last (0 before two)."""
+        n = self.delivered_depth
+        if n < 2 or self.first_depth_t is None:
+            return 0.0
+        return (n - 1) / max(self.last_depth_t - self.first_depth_t, 1e-6)
 
     def fps(self, now: float | None = None) -> float:
         """Depth frames delivered per second over the last FPS_WINDOW_S."""
@@ -56,6 +77,7 @@ class _Stream:
         self.cv = threading.Condition()
         self.stop_evt = stop_evt
         self.done = False
+        self.cancelled = False
         self.error: BaseException | None = None
         self._frames = frames
         self.thread = threading.Thread(target=self._read, daemon=True, name="appfusion-feed")
@@ -97,8 +119,10 @@ class _Stream:
         try:
             while True:
                 with self.cv:
-                    while not self.buf and not self.done:
+                    while not self.buf and not self.done and not self.cancelled:
                         self.cv.wait(0.1)
+                    if self.cancelled:
+                        raise StreamCancelled("the live stream was cancelled")
                     if self.buf:
                         fr = self.buf.popleft()
                         self.cv.notify_all()
@@ -108,7 +132,11 @@ class _Stream:
                         return
                 self.stats.delivered += 1
                 if fr.stream == "depth":
-                    self.stats.recent.append(time.monotonic())
+                    now = time.monotonic()
+                    self.stats.recent.append(now)
+                    st = self.stats
+                    st.first_depth_t = now if st.first_depth_t is None else st.first_depth_t
+                    st.last_depth_t, st.delivered_depth = now, st.delivered_depth + 1
                 yield fr
         finally:
             self.stop()
@@ -117,10 +145,12 @@ class _Stream:
         with self.cv:
             return bool(self.buf) or self.done
 
-    def stop(self) -> None:
-        """End the stream: the reader stops after its current frame; what is buffered is still served."""
+    def stop(self, cancel: bool = False) -> None:
+        """End the stream: the reader stops after its current frame. What is buffered is still
+        served, unless ``cancel``: then the consumer raises StreamCancelled at its next frame."""
         self.stop_evt.set()
         with self.cv:
+            self.cancelled = self.cancelled or cancel
             self.cv.notify_all()
 
 
@@ -183,10 +213,11 @@ class FeedSource:
                 self._stream.cv.notify_all()
 
     def end_stream(self, join_s: float = 1.0) -> None:
-        """Stop the live stream and forget it (cancel)."""
+        """Stop the live stream and forget it (cancel): a consumer still reading it raises
+        StreamCancelled."""
         s, self._stream, self._armed = self._stream, None, None
         if s is not None:
-            s.stop()
+            s.stop(cancel=True)
             s.thread.join(join_s)
 
     @property

@@ -10,43 +10,19 @@ A wire frustum object follows the camera; during geometry the fused surface
 """
 from __future__ import annotations
 
-import colorsys
 import time
 
 import bpy
 import numpy as np
 
-COVERAGE_TARGET = 5  # samples per point considered enough (the albedo figures use >= 5 views)
+# cluster_palette, coverage_colors and label_colors are also imported from here (results, painting)
+from .colors import COVERAGE_ATTR, PREVIEW_ATTR, cluster_palette, coverage_colors, label_colors, rgba  # noqa: F401
+
 MIN_INTERVAL_S = 0.15  # point colours at most ~6-7 Hz: above the 5 Hz goal, light on the main thread
 SURFACE_INTERVAL_S = 2.0  # the fused surface is big: refresh it rarely
 POINT_RADIUS_M = 0.0015
-ATTRS = ("af_preview", "af_coverage")
+ATTRS = (PREVIEW_ATTR, COVERAGE_ATTR)
 NODE_GROUP = "AppFusion Points"
-
-
-def cluster_palette(k: int) -> np.ndarray:
-    """k distinct colours, (k, 3) float32 in 0..1."""
-    return np.array([colorsys.hsv_to_rgb((i / max(k, 1) + 0.03) % 1.0, 0.75, 0.95) for i in range(k)],
-                    np.float32).reshape(-1, 3)
-
-
-def label_colors(labels: np.ndarray, k: int) -> np.ndarray:
-    """(N,) cluster labels -> (N, 3) palette colours."""
-    labels = np.asarray(labels, np.int64)
-    return cluster_palette(k)[np.clip(labels, 0, max(k - 1, 0))]
-
-
-def coverage_colors(counts: np.ndarray, target: int = COVERAGE_TARGET) -> np.ndarray:
-    """(N,) sample counts -> (N, 3): red (none) through yellow to green (target or more)."""
-    f = np.clip(np.asarray(counts, np.float32) / float(target), 0.0, 1.0)[:, None]
-    red, green = np.array([0.9, 0.1, 0.1], np.float32), np.array([0.1, 0.85, 0.2], np.float32)
-    return (1.0 - f) * red + f * green
-
-
-def rgba(rgb: np.ndarray) -> np.ndarray:
-    out = np.ones((len(rgb), 4), np.float32)
-    out[:, :3] = np.clip(rgb, 0.0, 1.0)
-    return out
 
 
 def _replace_if(obj, stale: bool):
@@ -123,7 +99,12 @@ def show_attribute(obj, attr: str) -> None:
 
 
 def set_colors(obj, attr: str, rgb: np.ndarray) -> None:
-    obj.data.color_attributes[attr].data.foreach_set("color", rgba(rgb).ravel())
+    set_buffer(obj, attr, rgba(rgb).ravel())
+
+
+def set_buffer(obj, attr: str, flat_rgba: np.ndarray) -> None:
+    """Copy a flat (N * 4,) float32 RGBA buffer into colour attribute ``attr``."""
+    obj.data.color_attributes[attr].data.foreach_set("color", flat_rgba)
     obj.data.update()
 
 
@@ -164,31 +145,18 @@ def ensure_frustum(scene, name: str, T_board_cam: np.ndarray, scale_m: float = 0
     return obj
 
 
-def payload_colors(preview: dict, n: int, k_hint: int = 0) -> np.ndarray | None:
-    """The per-point colour a payload implies: rho_d (or a shaded colour) once known, else the
-    cluster palette of its labels; None when it has neither for ``n`` points."""
-    for key in ("rho_d", "colors", "colour"):
-        c = preview.get(key)
-        if c is not None and len(c) == n:
-            return np.asarray(c, np.float32)
-    labels = preview.get("labels")
-    if labels is not None and len(labels) == n:
-        labels = np.asarray(labels)
-        k = max(k_hint, int(labels.max()) + 1 if labels.size else 0)
-        return label_colors(labels, k)
-    return None
-
-
 class PreviewState:
     """Throttles refreshes and remembers what was last shown.
 
-    refresh_times: perf_counter() of each point refresh (the panel's and the benchmark's rate).
+    refresh_times: perf_counter() of each refresh that wrote point colours (either attribute:
+    the panel's and the benchmark's rate); appearance_times: those that wrote ``af_preview``.
     """
 
     def __init__(self):
         self.last_refresh = -np.inf
         self.last_surface = -np.inf
         self.refresh_times: list[float] = []
+        self.appearance_times: list[float] = []
         self.view = ATTRS[0]
 
     def due(self, now: float | None = None) -> bool:
@@ -196,8 +164,11 @@ class PreviewState:
         return now - self.last_refresh >= MIN_INTERVAL_S
 
     def update(self, scene, scan_name: str, points_board: np.ndarray | None, preview: dict,
-               coverage: np.ndarray | None = None, k_hint: int = 0, force: bool = False) -> bool:
-        """Write the payload into Blender; returns True if the points refreshed."""
+               buffers: dict[str, np.ndarray], force: bool = False) -> bool:
+        """Show the payload when a refresh is due (or ``force``); returns True if it did.
+
+        preview: the merged payload (frustum, fused surface). buffers: flat RGBA point colours
+        by attribute (colors.point_buffers), worked out off the main thread where it can be."""
         now = time.perf_counter()
         if not (force or self.due(now)):
             return False
@@ -206,18 +177,16 @@ class PreviewState:
         if "surface_vertices" in preview and (force or now - self.last_surface >= SURFACE_INTERVAL_S):
             ensure_surface(scene, f"{scan_name}_surface", preview["surface_vertices"], preview["surface_faces"])
             self.last_surface = now
-        if points_board is not None and len(points_board):
-            n = len(points_board)
-            coverage = preview.get("coverage", coverage)
-            colors = payload_colors(preview, n, k_hint)
-            if colors is not None or (coverage is not None and len(coverage) == n):
-                obj = ensure_preview(scene, f"{scan_name}_preview", points_board)
-                if colors is not None:
-                    set_colors(obj, "af_preview", colors)
-                if coverage is not None and len(coverage) == n:
-                    set_colors(obj, "af_coverage", coverage_colors(coverage))
-                show_attribute(obj, self.view)
-        self.refresh_times.append(now)
+        n = len(points_board) if points_board is not None else 0
+        shown = {a: b for a, b in buffers.items() if n and len(b) == 4 * n}
+        if shown:
+            obj = ensure_preview(scene, f"{scan_name}_preview", points_board)
+            for attr, buf in shown.items():
+                set_buffer(obj, attr, buf)
+            show_attribute(obj, self.view)
+            self.refresh_times.append(now)
+            if PREVIEW_ATTR in shown:
+                self.appearance_times.append(now)
         self.last_refresh = now
         return True
 

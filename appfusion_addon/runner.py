@@ -4,11 +4,15 @@ Modal operators call :func:`tick` from their timer events; tests call it directl
 timers never fire in background mode. Sessions are Python objects kept here by scene
 name (never in ID properties); their durable state is saved in the session folder.
 
-A tick steps the stage one unit at a time (``Session.step(0)``) while the frame feed has
-a frame buffered and the budget lasts, so the main thread never waits for the sensor.
-Stages in ``WORKER_STAGES`` (or all, with the scene's ``worker_thread``) run in a worker
-thread instead; their ticks only apply what the worker reported. Only the main thread
-touches bpy either way.
+Interactively every stage runs in a :class:`StageWorker` thread, one unit at a time
+(``Session.step(0)``): a unit is never cut, and one can take far longer than a tick (a
+cluster refresh, a checkpoint, a jit kernel's first call, a mesh extraction). A tick then
+only drains the worker's reports, merged into one, and copies the point colours the worker
+(and the coverage tracker) already made into Blender with ``foreach_set``: about a
+millisecond of main-thread work at 100k points, and few places to wait for the GIL. The batch path
+(:func:`run_to_end`, ``threaded=False``) steps the stage in the calling thread instead,
+while the frame feed has a frame buffered and the budget lasts, so it never waits for
+the sensor. Only the main thread touches bpy either way.
 """
 from __future__ import annotations
 
@@ -22,13 +26,15 @@ import numpy as np
 
 from ..core.session import STAGES, Progress, Session, Settings, StageOrderError
 from ..core.sources import open_source, start_live_phase
-from .playback import FeedSource
-from .preview import PreviewState, cluster_palette
+from .colors import COVERAGE_ATTR, cluster_palette, point_buffers
+from .playback import FeedSource, StreamCancelled
+from .preview import PreviewState
 
-WORKER_STAGES = frozenset({"finalize"})
+WORKER_STAGES = frozenset(STAGES)   # every stage's units can overrun a tick (see the docstring)
 COVERAGE_STAGES = frozenset({"reflectance", "albedo"})
 PREVIEW_SHARE = 0.25     # of the tick budget kept back for the preview when one is due
 MAX_WARNINGS = 8
+CANCEL_JOIN_S = 10.0     # a cancel waits this long for the worker's current unit to end
 
 
 class ScanFailed(RuntimeError):
@@ -44,34 +50,57 @@ class LiveScan:
     tick_times_s: list[float] = field(default_factory=list)
     preview: PreviewState = field(default_factory=PreviewState)
     pending: dict = field(default_factory=dict)      # preview payload not shown yet (merged)
+    buffers: dict = field(default_factory=dict)      # point colours not shown yet: attribute -> flat RGBA
     coverage: object | None = None                   # CoverageTracker while a stage has one
+    coverage_shown: int = -1                         # its version last shown
+    stage_coverage: bool = False                     # the stage sends its own "coverage" (the tracker yields)
     worker: "StageWorker | None" = None
     error: str = ""
     paint: object | None = None                      # painting.PaintMap while painting
 
 
 class StageWorker(threading.Thread):
-    """Runs the active stage's generator to the end off the main thread; reports through a queue."""
+    """Runs the active stage's generator to the end off the main thread, one unit at a time.
 
-    def __init__(self, session: Session):
+    Each Progress goes into ``reports`` as ``(progress, buffers)``: the point colours its
+    payload implies for ``n_points`` points (colors.point_buffers; ``k`` clusters until a
+    payload names its alphas). A cancel takes effect between units, or at once while the
+    stage waits for a frame (the feed's StreamCancelled)."""
+
+    def __init__(self, session: Session, n_points: int = 0, k: int = 0):
         super().__init__(daemon=True, name=f"appfusion-{session.active}")
         self.session = session
+        self.n_points, self.k = n_points, k
         self.reports: queue.SimpleQueue = queue.SimpleQueue()
         self.cancel_evt = threading.Event()
         self.error: BaseException | None = None
+        self.cpu_s = 0.0          # CPU seconds this thread used, once it has ended (the benchmark's)
 
     def run(self) -> None:
+        try:
+            self._run()
+        finally:
+            self.cpu_s = time.thread_time()
+
+    def _run(self) -> None:
         try:
             while self.session.active is not None:
                 if self.cancel_evt.is_set():
                     self.session.cancel()
                     return
-                p = self.session.step(0.05)
+                p = self.session.step(0.0)
                 if p is not None:
-                    self.reports.put(p)
+                    self.reports.put((p, self._buffers(p.preview or {})))
+        except StreamCancelled:
+            self.session.cancel()
         except BaseException as e:  # noqa: BLE001 - the main thread reports it
             self.error = e
             self.session.cancel()
+
+    def _buffers(self, preview: dict) -> dict:
+        if "alpha" in preview:
+            self.k = len(preview["alpha"])
+        return point_buffers(preview, self.n_points, self.k) if self.n_points else {}
 
 
 _LIVE: dict[str, LiveScan] = {}
@@ -153,13 +182,28 @@ def live_scan(scene) -> LiveScan | None:
     return _LIVE.get(scene.name)
 
 
+def _stop(live: LiveScan, join_s: float) -> bool:
+    """Stop the running stage, keeping its checkpoint; False if its worker is still inside a
+    unit after ``join_s`` (it closes the stage itself when that unit ends)."""
+    w = live.worker
+    if w is not None:
+        w.cancel_evt.set()
+        if live.feed is not None:
+            live.feed.end_stream()          # a worker waiting for a frame stops at once
+        w.join(join_s)
+        if w.is_alive():
+            return False
+        live.worker = None
+    live.session.cancel()
+    if live.feed is not None:
+        live.feed.end_stream()
+    return True
+
+
 def close(scene) -> None:
     live = _LIVE.pop(scene.name, None)
     if live is not None:
-        if live.worker is not None:
-            live.worker.cancel_evt.set()
-            live.worker.join(5.0)
-        live.session.cancel()
+        _stop(live, 5.0)
         if live.feed is not None:
             live.feed.close()
 
@@ -167,7 +211,7 @@ def close(scene) -> None:
 def close_all() -> None:
     for name in list(_LIVE):
         live = _LIVE.pop(name)
-        live.session.cancel()
+        _stop(live, 5.0)
         if live.feed is not None:
             live.feed.close()
 
@@ -188,17 +232,22 @@ def running_scene() -> str | None:
 
 
 def start_stage(scene, stage: str, threaded: bool | None = None, **open_kw) -> LiveScan:
-    """Start ``stage`` on the scene's session; raises StageOrderError with the reason if refused."""
+    """Start ``stage`` on the scene's session; raises StageOrderError with the reason if refused.
+
+    threaded: run it in a StageWorker (the default for interactive use, ``WORKER_STAGES``)
+    or step it in the ticks' own thread (False: the batch path)."""
     other = running_scene()
     if other is not None and other != scene.name:
         raise StageOrderError(f"a scan is already running in scene {other!r}; finish or cancel it first")
     live = get_or_open(scene, **open_kw)
+    if live.worker is not None and live.session.active is None:
+        live.worker.join(CANCEL_JOIN_S)   # its stage has ended: the thread goes before the next starts
     live.session.start(stage)
     props = scene.appfusion
     live.stage = stage
     live.error = ""
-    live.pending = {}
-    live.coverage = None
+    live.pending, live.buffers = {}, {}
+    live.coverage, live.coverage_shown, live.stage_coverage = None, -1, False
     if live.feed is not None:
         start_live_phase(live.feed.inner, stage)
         live.feed.start_phase(stage)
@@ -210,9 +259,10 @@ def start_stage(scene, stage: str, threaded: bool | None = None, **open_kw) -> L
     for i in reversed(range(len(props.warnings))):
         if props.warnings[i].stage == stage:
             props.warnings.remove(i)
-    threaded = (stage in WORKER_STAGES or props.worker_thread) if threaded is None else threaded
+    threaded = stage in WORKER_STAGES if threaded is None else threaded
     if threaded:
-        live.worker = StageWorker(live.session)
+        pts = _points(live.session)
+        live.worker = StageWorker(live.session, len(pts) if pts is not None else 0, len(props.clusters))
         live.worker.start()
     return live
 
@@ -285,19 +335,26 @@ def _points(session: Session):
 
 
 def _show(scene, live: LiveScan, force: bool = False) -> None:
-    """Refresh the viewport from the merged payload (throttled), and the panel's live figures."""
+    """Refresh the viewport from the merged payload and colours (throttled), and the panel's
+    live figures. The tracker's coverage is taken only when a refresh is due and it has changed."""
     props = scene.appfusion
-    cov = live.coverage.counts() if live.coverage is not None else None
-    k = len(props.clusters)
-    if live.preview.update(scene, props.scan_name, _points(live.session), live.pending, cov, k, force=force):
+    due = force or live.preview.due()
+    tr = live.coverage
+    if due and tr is not None and not live.stage_coverage and tr.version != live.coverage_shown:
+        live.coverage_shown = tr.version
+        if tr.buffer is not None:
+            live.buffers[COVERAGE_ATTR] = tr.buffer
+        if "samples" not in live.pending:
+            props.samples = tr.total
+    if due and live.preview.update(scene, props.scan_name, _points(live.session), live.pending, live.buffers,
+                                   force=force):
+        live.buffers = {}
         for key in ("labels", "rho_d", "colors", "colour", "coverage", "surface_vertices"):
             live.pending.pop(key, None)
     if live.feed is not None:
         props.frames_dropped = live.feed.stats.dropped
         if not live.pending.get("fps"):
             props.fps = live.feed.stats.fps()
-    if cov is not None and "samples" not in live.pending:
-        props.samples = int(cov.sum())
     props.preview_hz = live.preview.rate_hz()
 
 
@@ -342,26 +399,57 @@ def tick(scene, budget_s: float = 0.02) -> bool:
     return running
 
 
-def _merge(scene, live: LiveScan, p: Progress) -> None:
-    apply_progress(scene.appfusion, p)
-    if p.preview:
-        live.pending.update(p.preview)
+def _merge(scene, live: LiveScan, p: Progress, buffers: dict | None = None) -> None:
+    """Apply ``p`` to the panel and queue its payload for the next refresh. ``buffers``: its point
+    colours as the worker made them; None (the stage stepped here) makes them here."""
+    props = scene.appfusion
+    apply_progress(props, p)
+    if not p.preview:
+        return
+    live.pending.update(p.preview)
+    live.stage_coverage = live.stage_coverage or "coverage" in p.preview
+    if buffers is None:
+        pts = _points(live.session)
+        buffers = point_buffers(p.preview, len(pts), len(props.clusters)) if pts is not None else {}
+    live.buffers.update(buffers)
 
 
 def _drain_worker(scene, live: LiveScan):
-    last = None
+    """Apply what the worker reported since the last tick, merged into one Progress (the last
+    fraction and message, every warning, the payloads and colours merged in order); re-raise
+    its error."""
+    w = live.worker
+    alive = w.is_alive()        # before draining: a report put just before it ended is not lost
+    reports = []
     while True:
         try:
-            p = live.worker.reports.get_nowait()
+            reports.append(w.reports.get_nowait())
         except queue.Empty:
             break
-        last = p
-        _merge(scene, live, p)
-    if not live.worker.is_alive():
-        w, live.worker = live.worker, None
+    last = None
+    if reports:
+        last, buffers = _coalesce(reports)
+        _merge(scene, live, last, buffers)
+    if not alive:
+        live.worker = None
         if w.error is not None:
             raise w.error
     return last
+
+
+def _coalesce(reports: list[tuple[Progress, dict]]) -> tuple[Progress, dict]:
+    """One (Progress, buffers) standing for the worker's ``reports`` (in order, at least one)."""
+    if len(reports) == 1:
+        return reports[0]
+    preview: dict = {}
+    buffers: dict = {}
+    warnings: list[str] = []
+    for p, b in reports:
+        preview.update(p.preview or {})
+        buffers.update(b)
+        warnings += [w for w in p.warnings if w not in warnings]
+    last = reports[-1][0]
+    return Progress(last.stage, last.fraction, last.message, preview, warnings), buffers
 
 
 def _failed(scene, live: LiveScan, stage: str, e: Exception) -> None:
@@ -409,13 +497,7 @@ def cancel(scene) -> None:
     if live is None or (live.session.active is None and live.worker is None):
         return
     stage = live.stage
-    if live.worker is not None:
-        live.worker.cancel_evt.set()
-        live.worker.join(10.0)
-        live.worker = None
-    live.session.cancel()
-    if live.feed is not None:
-        live.feed.end_stream()
+    _stop(live, CANCEL_JOIN_S)
     row = scene.appfusion.stage(stage)
     row.state = "CANCELLED"
     row.message = (row.message + " (cancelled; resumable)")[:200]

@@ -1,20 +1,30 @@
 """The interactive loop: main-thread time per tick, preview refresh rate and end-to-end frames
 per second while a recording plays back at 30 fps through the operators' tick loop.
 
-Two stages are driven by ``runner.tick`` (20 ms budget, a 20 ms timer like the modal
-operator's) in the bpy wheel:
+Stages are driven by ``runner.tick`` (20 ms budget, a 20 ms timer like the modal operator's)
+in the bpy wheel, in the mode a user gets from the panel's buttons (every stage in a worker
+thread) unless a row says otherwise:
 
 - ``synthetic``: a stand-in stage whose unit is 5 ms of busy work per depth+IR pair
   (the loop's own overhead);
 - ``reflectance``: the real IR stage on the 40-frame virtual session's reflectance pairs,
-  re-timed to 30 fps and looped (poses and points from the simulator's ground truth), after
-  one unpaced warm-up run so that its kernels are compiled; stepped on the main thread,
-  then again in a worker thread (the scene's ``worker_thread`` setting).
+  re-timed to 30 fps and looped, at the default 100,000 sample points (area-uniform on the
+  simulator's ground-truth mesh, with its poses), after one unpaced warm-up run so that its
+  kernels are compiled; in the worker thread (the default), then stepped on the main
+  thread (how the batch path steps it; the figure before the worker became the default).
+
+Per row: main-thread time per tick (p50, p95; max in min..max), the main thread's wait to
+start a tick (the 20 ms sleep's overshoot: the GIL held by the worker, and the scheduler),
+the preview refresh rate (point-colour writes per second; the ``af_preview`` share in the
+note), the end-to-end rate (depth+IR pairs handed to the stage per second, first to last,
+while the recording plays at 30 fps), frames dropped, and the time from the last pair to
+the stage's result.
 
     .venv/bin/python benchmarks/bench_interactive.py [--quick]
 """
 from __future__ import annotations
 
+import resource
 import sys
 import tempfile
 import time
@@ -29,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))   # the t
 BUDGET_S = 0.02
 TIMER_S = 0.02
 FPS = 30.0
+N_POINTS = 100_000      # Settings' default
 
 
 def _blender():
@@ -73,7 +84,7 @@ def _pairs(src):
     return paired_depth_ir(src.frames("reflectance", ("depth", "ir")))
 
 
-def _recording(quick: bool) -> Path:
+def _recording() -> Path:
     from appfusion.core.simulate.session import simulate_recording
 
     path = Path(tempfile.gettempdir()) / "appfusion-bench-interactive" / "three-materials-40.afrec"
@@ -82,34 +93,56 @@ def _recording(quick: bool) -> Path:
     return path
 
 
-def _drive(bpy, sess, stage: str, rate: float | None, threaded: bool = False):
-    """Run ``stage`` through the tick loop as the modal operator would; returns the figures."""
+def _drive(bpy, sess, stage: str, rate: float | None, threaded: bool | None = None) -> dict:
+    """Run ``stage`` through the tick loop as the modal operator would; returns the figures.
+
+    threaded: None for the interactive default, False to step the stage on the main thread."""
     from appfusion.appfusion_addon import runner
 
     scene = bpy.context.scene
     live = runner.attach(scene, sess)
     live.tick_times_s.clear()
     live.preview.refresh_times.clear()
+    live.preview.appearance_times.clear()
     sess.source.rate = rate
+    ru0 = resource.getrusage(resource.RUSAGE_SELF)
     runner.start_stage(scene, stage, threaded=threaded)
+    worker = live.worker
+    waits, cpu = [], []
     t0 = time.perf_counter()
     while True:
-        t_tick = time.perf_counter()
-        if not runner.tick(scene, BUDGET_S):
+        t_tick, c_tick = time.perf_counter(), time.thread_time()
+        running = runner.tick(scene, BUDGET_S)
+        cpu.append(time.thread_time() - c_tick)
+        if not running:
             break
-        time.sleep(max(0.0, TIMER_S - (time.perf_counter() - t_tick)))   # the timer's period
+        nap = max(0.0, TIMER_S - (time.perf_counter() - t_tick))   # the timer's period
+        t_nap = time.perf_counter()
+        time.sleep(nap)
+        waits.append(time.perf_counter() - t_nap - nap)
     wall = time.perf_counter() - t0
-    res = sess.results.get(stage)
-    ticks = np.array(live.tick_times_s) * 1e3
+    t_done = time.monotonic()
+    ru1 = resource.getrusage(resource.RUSAGE_SELF)
+    process_cpu_s = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
     stats = sess.source.stats
-    out = {"wall_s": wall, "ticks_ms": ticks, "pairs": stats.delivered // 2, "dropped": stats.dropped,
-           "refresh_hz": len(live.preview.refresh_times) / wall, "result": res, "error": live.error}
+    out = {"wall_s": wall, "ticks_ms": np.array(live.tick_times_s) * 1e3, "waits_ms": np.array(waits) * 1e3,
+           "cpu_ms": np.array(cpu) * 1e3, "process_cores": process_cpu_s / wall,
+           "stage_cpu_s": worker.cpu_s if worker is not None else sum(cpu),
+           "pairs": stats.delivered // 2, "dropped": stats.dropped, "stream_fps": stats.stream_fps(),
+           "finish_s": t_done - stats.last_depth_t if stats.last_depth_t is not None else float("nan"),
+           "refresh_hz": _rate(live.preview.refresh_times), "appearance_hz": _rate(live.preview.appearance_times),
+           "result": sess.results.get(stage), "error": live.error}
     runner.close(scene)
     return out
 
 
+def _rate(times: list[float]) -> float:
+    """Events per second from the first to the last (the stage's running time, not its start)."""
+    return (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
+
+
 def _metrics(tag: str, r: dict, n_pairs: int) -> list[Metric]:
-    t = r["ticks_ms"]
+    t, w, c = r["ticks_ms"], r["waits_ms"], r["cpu_ms"]
     busy = t[t > 0.5]
     note = f"{n_pairs} pairs at {FPS:g} fps; {r['dropped']} frames dropped" + (f"; {r['error']}" if r["error"] else "")
     return [
@@ -117,18 +150,70 @@ def _metrics(tag: str, r: dict, n_pairs: int) -> list[Metric]:
                min=float(t.min()), max=float(t.max()), runs=len(t), note=note),
         Metric(f"{tag}: main-thread time per tick p95", float(np.percentile(t, 95)), "ms", target="<= 20",
                runs=len(t), note=f"ticks with work: p95 {np.percentile(busy, 95) if len(busy) else 0:.1f} ms"),
-        Metric(f"{tag}: preview refresh rate", r["refresh_hz"], "Hz", target=">= 5"),
-        Metric(f"{tag}: end-to-end frames per second", r["pairs"] / r["wall_s"], "fps", target=f">= {FPS:g}",
-               paper="7-16", note=note, extra={"dropped_frames": r["dropped"], "pairs_fused": r["pairs"]}),
+        Metric(f"{tag}: main-thread CPU per tick p95", float(np.percentile(c, 95)), "ms", target="<= 20",
+               min=float(c.min()), max=float(c.max()), runs=len(c),
+               note="thread CPU time: the work a tick puts on the main thread, without waits"),
+        Metric(f"{tag}: main-thread wait to start a tick p95", float(np.percentile(w, 95)), "ms",
+               min=float(w.min()), max=float(w.max()), runs=len(w),
+               note="overshoot of the 20 ms sleep between ticks: the GIL held by other threads, the scheduler"),
+        Metric(f"{tag}: preview refresh rate", r["refresh_hz"], "Hz", target=">= 5",
+               note=f"point-colour writes; af_preview (labels / rho_d) {r['appearance_hz']:.1f} Hz of them"),
+        Metric(f"{tag}: end-to-end frames per second", r["stream_fps"], "fps", target=f">= {FPS:g}",
+               paper="7-16", note=note + f"; {r['pairs'] / r['wall_s']:.1f} fps over the whole run",
+               extra={"dropped_frames": r["dropped"], "pairs_fused": r["pairs"]}),
         Metric(f"{tag}: frames dropped", r["dropped"], "frames", target="0", note=f"of {2 * n_pairs}"),
+        Metric(f"{tag}: stage CPU per pair", 1e3 * r["stage_cpu_s"] / max(r["pairs"], 1), "ms",
+               target=f"<= {1e3 / FPS:.0f}",
+               note=f"the stage's thread; the process used {r['process_cores']:.2f} cores while it ran "
+                    "(2 here, shared)"),
+        Metric(f"{tag}: last pair to the stage's result", r["finish_s"], "s",
+               note="the final cluster refresh and the result's views"),
     ]
+
+
+def _dense_geometry(src, loop: LoopedPairs, n: int):
+    """The ground-truth mesh with n area-uniform sample points (normals interpolated from the
+    vertices; the stage's bilateral smoothing is left out, a minute at 100k) and the loop's poses."""
+    from appfusion.core.geometry.points import sample_surface, vertex_normals
+    from appfusion.core.geometry.stage import GeometryResult
+
+    obj = src.groundtruth.object
+    V, F = obj["vertices"].astype(np.float32), obj["faces"].astype(np.int32)
+    P, face, bary = sample_surface(V, F, n, np.random.default_rng(0))
+    N = (bary[:, :, None] * vertex_normals(V, F)[F[face]]).sum(1)
+    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    ids, poses = loop.pose_ids(src.groundtruth.poses)
+    return GeometryResult(P.astype(np.float32), N.astype(np.float32), V, F, ids, ids / 2 / FPS, poses, True)
+
+
+def _reflectance_rows(bpy, src, loop: LoopedPairs, n: int, workdir: Path, n_pairs: int) -> list[Metric]:
+    """The IR stage at n points: a warm-up, then the worker thread (default) and the main thread."""
+    from appfusion.appfusion_addon.playback import FeedSource
+    from appfusion.core.session import Session, Settings
+
+    sess = Session(FeedSource(loop, rate=None), Settings(n_points=n), workdir=workdir)
+    sess.results["geometry"], sess.done = _dense_geometry(src, loop, n), ["geometry"]
+
+    def again(threaded):
+        sess.done.remove("reflectance")
+        for p in (workdir / "state").glob("reflectance*"):
+            p.unlink()
+        return _drive(bpy, sess, "reflectance", 1.0, threaded)
+
+    warm = _drive(bpy, sess, "reflectance", None, threaded=False)          # compiles the kernels
+    tag = f"reflectance N={n}"
+    out = _metrics(f"{tag}, worker thread (default)", again(None), n_pairs)
+    out += _metrics(f"{tag}, main thread (batch stepping)", again(False), n_pairs)
+    out.append(Metric(f"{tag}: warm-up run (first kernels compiled)", warm["wall_s"], "s",
+                      note=f"longest tick {warm['ticks_ms'].max() / 1e3:.1f} s: a unit that compiles"))
+    return out
 
 
 def collect(quick: bool) -> list[Metric]:
     from appfusion.appfusion_addon.playback import FeedSource
     from appfusion.core.recording.reader import RecordingSource
-    from appfusion.core.session import Session, Settings
-    from test_interactive_support import FakeGeometry, SyntheticSource, fusing_stage, geometry_stage
+    from appfusion.core.session import Session
+    from test_interactive_support import SyntheticSource, fusing_stage, geometry_stage
 
     bpy = _blender()
     n_pairs = 60 if quick else 300
@@ -141,26 +226,11 @@ def collect(quick: bool) -> list[Metric]:
             pass
         out += _metrics("synthetic 5 ms/pair", _drive(bpy, sess, "reflectance", 1.0), n_pairs)
 
-        src = RecordingSource(_recording(quick))
+        src = RecordingSource(_recording())
         loop = LoopedPairs(src, n_pairs)
-        obj = src.groundtruth.object
-        ids, poses = loop.pose_ids(src.groundtruth.poses)
-        v = obj["vertices"].astype(np.float32)
-        geo = FakeGeometry(v, obj["normals"].astype(np.float32), v, obj["faces"].astype(np.int32),
-                           ids, ids / 2 / FPS, poses)
-        settings = Settings(n_points=len(v))
-        sess = Session(FeedSource(loop, rate=None), settings, workdir=Path(tmp) / "refl")
-        sess.results["geometry"], sess.done = geo, ["geometry"]
-        warm = _drive(bpy, sess, "reflectance", None)          # compiles the kernels
-        sess.done.remove("reflectance")
-        for p in (Path(tmp) / "refl" / "state").glob("reflectance*"):
-            p.unlink()
-        tag = f"reflectance N={len(v)}"
-        out += _metrics(tag, _drive(bpy, sess, "reflectance", 1.0), n_pairs)
-        sess.done.remove("reflectance")
-        out += _metrics(f"{tag}, worker thread", _drive(bpy, sess, "reflectance", 1.0, threaded=True), n_pairs)
-        out.append(Metric("reflectance: warm-up run (first kernels compiled)", warm["wall_s"], "s",
-                          note=f"longest tick {warm['ticks_ms'].max() / 1e3:.1f} s: a unit that compiles"))
+        n_mesh = len(src.groundtruth.object["vertices"])
+        for n in (N_POINTS,) if quick else (n_mesh, N_POINTS):
+            out += _reflectance_rows(bpy, src, loop, n, Path(tmp) / f"refl-{n}", n_pairs)
     return out
 
 

@@ -32,6 +32,7 @@ def _run(runner, scene, stage, budget=0.02, limit_s=30.0):
     while runner.tick(scene, budget):
         ticks += 1
         assert time.perf_counter() < t_end, f"{stage} did not finish"
+        time.sleep(0.002)       # between timer events the worker has the interpreter to itself
     return ticks
 
 
@@ -115,7 +116,7 @@ def test_second_scan_and_out_of_order_are_refused(empty_scene, runner, tmp_path,
     runner.attach(empty_scene, _session(tmp_path, feed))
     with pytest.raises(StageOrderError, match="needs geometry"):
         runner.start_stage(empty_scene, "reflectance")
-    runner.start_stage(empty_scene, "geometry")
+    runner.start_stage(empty_scene, "geometry", threaded=False)    # stays running until ticked
     with pytest.raises(StageOrderError, match="still running"):
         runner.start_stage(empty_scene, "reflectance")
     other = blender.data.scenes.new("Other")
