@@ -54,6 +54,7 @@ class LiveScan:
     coverage: object | None = None                   # CoverageTracker while a stage has one
     coverage_shown: int = -1                         # its version last shown
     stage_coverage: bool = False                     # the stage sends its own "coverage" (the tracker yields)
+    changed: bool = False                            # a tick changed what the panel or viewport shows
     worker: "StageWorker | None" = None
     error: str = ""
     paint: object | None = None                      # painting.PaintMap while painting
@@ -334,9 +335,10 @@ def _points(session: Session):
     return getattr(geo, "points_board", None)
 
 
-def _show(scene, live: LiveScan, force: bool = False) -> None:
+def _show(scene, live: LiveScan, force: bool = False) -> bool:
     """Refresh the viewport from the merged payload and colours (throttled), and the panel's
-    live figures. The tracker's coverage is taken only when a refresh is due and it has changed."""
+    live figures; True if the viewport refreshed. The tracker's coverage is taken only when a
+    refresh is due and it has changed."""
     props = scene.appfusion
     due = force or live.preview.due()
     tr = live.coverage
@@ -346,8 +348,9 @@ def _show(scene, live: LiveScan, force: bool = False) -> None:
             live.buffers[COVERAGE_ATTR] = tr.buffer
         if "samples" not in live.pending:
             props.samples = tr.total
-    if due and live.preview.update(scene, props.scan_name, _points(live.session), live.pending, live.buffers,
-                                   force=force):
+    shown = due and live.preview.update(scene, props.scan_name, _points(live.session), live.pending,
+                                        live.buffers, force=force)
+    if shown:
         live.buffers = {}
         for key in ("labels", "rho_d", "colors", "colour", "coverage", "surface_vertices"):
             live.pending.pop(key, None)
@@ -356,6 +359,7 @@ def _show(scene, live: LiveScan, force: bool = False) -> None:
         if not live.pending.get("fps"):
             props.fps = live.feed.stats.fps()
     props.preview_hz = live.preview.rate_hz()
+    return shown
 
 
 def tick(scene, budget_s: float = 0.02) -> bool:
@@ -391,8 +395,8 @@ def tick(scene, budget_s: float = 0.02) -> bool:
         live.tick_times_s.append(time.perf_counter() - t0)
         return False
     running = live.session.active is not None or live.worker is not None
-    if last is not None or live.coverage is not None:
-        _show(scene, live, force=not running)
+    shown = (last is not None or live.coverage is not None) and _show(scene, live, force=not running)
+    live.changed = live.changed or last is not None or shown or not running
     if not running:
         _finished(scene, live, stage)
     live.tick_times_s.append(time.perf_counter() - t0)
@@ -509,6 +513,16 @@ def finish_capture(scene) -> None:
     live = _LIVE.get(scene.name)
     if live is not None and live.feed is not None:
         live.feed.finish()
+
+
+def take_redraw(scene) -> bool:
+    """True once after ticks changed what the panel or the viewport shows: the operator redraws
+    then, not on every timer event."""
+    live = _LIVE.get(scene.name)
+    if live is None or not live.changed:
+        return False
+    live.changed = False
+    return True
 
 
 def last_error(scene) -> str:

@@ -1,5 +1,8 @@
 """The stage operators: modal in the UI (ticks of <= 20 ms of main-thread work), to the end in execute().
 
+From a button (invoke) the stage runs in a worker thread and each 20 ms timer event applies
+what it reported (``runner.tick``); the 3D views redraw only when that changed something.
+
 ``appfusion.run_stage`` takes the stage as an enum; ``appfusion.stage_<name>`` (one per
 stage) and ``appfusion.scan_all`` are the panel's buttons. ESC or right-click cancels and
 keeps what was recorded and checkpointed; starting the stage again resumes it. In
@@ -22,8 +25,10 @@ def _open_kw(context):
 
 
 def _redraw(context) -> None:
+    """The 3D views (the preview and the sidebar's panel) draw again."""
     for area in context.screen.areas if context.screen else ():
-        area.tag_redraw()
+        if area.type == "VIEW_3D":
+            area.tag_redraw()
 
 
 class StageOperatorBase:
@@ -80,7 +85,8 @@ class StageOperatorBase:
             return {"CANCELLED"}
         if event.type == "TIMER":
             still = runner.tick(context.scene, self.budget_ms / 1000.0)
-            _redraw(context)
+            if runner.take_redraw(context.scene):
+                _redraw(context)
             if not still:
                 err = runner.last_error(context.scene)
                 if err:

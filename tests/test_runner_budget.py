@@ -171,7 +171,10 @@ def test_reports_between_ticks_are_merged(empty_scene, runner, tmp_path):
     _ticks(runner, empty_scene)
     runner.start_stage(empty_scene, "reflectance")
     time.sleep(0.25)                        # the first three are queued, the fourth is not
+    runner.take_redraw(empty_scene)
     assert runner.tick(empty_scene)
+    assert runner.take_redraw(empty_scene) and not runner.take_redraw(empty_scene)   # once per change
+    assert runner.tick(empty_scene) and not runner.take_redraw(empty_scene)          # nothing new
     props = empty_scene.appfusion
     row = props.stage("reflectance")
     assert row.fraction == pytest.approx(0.6) and row.message == "three"
