@@ -50,7 +50,8 @@ def _flatten(acc: dict) -> dict:
     return out
 
 
-def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, log=print) -> dict:
+def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, log=print,
+                    render: bool = True) -> dict:
     from ..appfusion_addon import batch
     from ..core.recording.reader import RecordingSource
     from ..core.session import Settings
@@ -72,7 +73,19 @@ def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, 
     figures = _flatten(report.get("accuracy", {}))
     figures["scan_s"] = time.perf_counter() - t0
     figures["missing_stages"] = report.get("missing_stages", {})
+    if render and src.groundtruth is not None and src.groundtruth.object is not None and report.get("blend"):
+        figures.update(render_figures(Path(report["blend"]).parent, src.groundtruth.folder))
     return figures
+
+
+def render_figures(asset_dir: Path, groundtruth_dir: Path) -> dict:
+    """Render PSNR of the asset's scene.blend against the true object at 3 novel views and
+    lighting (``appfusion_addon/writers/novel_views.py``); view strips in ``novel_views/``."""
+    from ..appfusion_addon.writers import novel_views
+
+    t0 = time.perf_counter()
+    score = novel_views.render_psnr(asset_dir, groundtruth_dir, strips_dir=asset_dir / "novel_views")
+    return {**score.figures(), "render_s": time.perf_counter() - t0}
 
 
 def evaluate_sevenscenes(root: Path, log=print) -> dict:
@@ -126,7 +139,7 @@ def format_rows(results: dict) -> str:
 
 
 def main(presets: list[str] | None = None, json_path: Path | None = None, quick: bool = False,
-         root: Path | None = None, log=print) -> int:
+         root: Path | None = None, log=print, render: bool = True) -> int:
     root = Path(root or REPO / "out" / "evaluate")
     root.mkdir(parents=True, exist_ok=True)
     presets = list(presets or (QUICK_PRESETS if quick else DEFAULT_PRESETS))
@@ -134,7 +147,7 @@ def main(presets: list[str] | None = None, json_path: Path | None = None, quick:
     results, failures = {}, []
     for p in presets:
         try:
-            results[p] = evaluate_preset(p, root, frames, log=log)
+            results[p] = evaluate_preset(p, root, frames, log=log, render=render)
         except Exception as e:  # a crash is a failure, but the other presets still run
             results[p] = {"error": f"{type(e).__name__}: {e}"}
             failures.append(f"{p}: crashed: {type(e).__name__}: {e}")
