@@ -392,6 +392,7 @@ def tick(scene, budget_s: float = 0.02) -> bool:
     except Exception as e:  # noqa: BLE001 - any stage error ends the stage, with its reason
         live.session.cancel()
         _failed(scene, live, stage, e)
+        live.changed = True
         live.tick_times_s.append(time.perf_counter() - t0)
         return False
     running = live.session.active is not None or live.worker is not None

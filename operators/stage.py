@@ -108,6 +108,7 @@ class StageOperatorBase:
         if self._timer is not None:
             context.window_manager.event_timer_remove(self._timer)
             self._timer = None
+        _redraw(context)        # the panel shows how the stage ended
 
 
 class APPFUSION_OT_run_stage(StageOperatorBase, bpy.types.Operator):
