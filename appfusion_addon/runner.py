@@ -75,15 +75,8 @@ class StageWorker(threading.Thread):
         self.reports: queue.SimpleQueue = queue.SimpleQueue()
         self.cancel_evt = threading.Event()
         self.error: BaseException | None = None
-        self.cpu_s = 0.0          # CPU seconds this thread used, once it has ended (the benchmark's)
 
     def run(self) -> None:
-        try:
-            self._run()
-        finally:
-            self.cpu_s = time.thread_time()
-
-    def _run(self) -> None:
         try:
             while self.session.active is not None:
                 if self.cancel_evt.is_set():

@@ -2,23 +2,29 @@
 per second while a recording plays back at 30 fps through the operators' tick loop.
 
 Stages are driven by ``runner.tick`` (20 ms budget, a 20 ms timer like the modal operator's)
-in the bpy wheel, in the mode a user gets from the panel's buttons (every stage in a worker
-thread) unless a row says otherwise:
+in the bpy wheel, in the mode a user gets from the panel's buttons (the stage in a worker
+thread) unless a row says "main thread":
 
 - ``synthetic``: a stand-in stage whose unit is 5 ms of busy work per depth+IR pair
   (the loop's own overhead);
 - ``reflectance``: the real IR stage on the 40-frame virtual session's reflectance pairs,
   re-timed to 30 fps and looped, at the default 100,000 sample points (area-uniform on the
-  simulator's ground-truth mesh, with its poses), after one unpaced warm-up run so that its
-  kernels are compiled; in the worker thread (the default), then stepped on the main
-  thread (how the batch path steps it; the figure before the worker became the default).
+  simulator's ground-truth mesh, with its poses; the full run also at the mesh's vertices);
+- ``albedo``: the real RGB stage the same way on the albedo pairs (ground-truth environment,
+  three clusters of alphas 0.05 / 0.2 / 0.5); pass 1 (rho_d) takes the live stream, pass 2
+  (rho_s) re-reads the frames after it, so it shows in "last pair to the stage's result".
 
-Per row: main-thread time per tick (p50, p95; max in min..max), the main thread's wait to
-start a tick (the 20 ms sleep's overshoot: the GIL held by the worker, and the scheduler),
-the preview refresh rate (point-colour writes per second; the ``af_preview`` share in the
-note), the end-to-end rate (depth+IR pairs handed to the stage per second, first to last,
-while the recording plays at 30 fps), frames dropped, and the time from the last pair to
-the stage's result.
+Each stage first runs once unpaced so that its kernels are compiled. The full run repeats
+every stage stepped on the main thread (how the batch path steps it, and how the operators
+ran before the worker became the default).
+
+Per row: main-thread time per tick (p50, p95; max in min..max) and its CPU time; the main
+thread's wait to start a tick (the 20 ms sleep's overshoot: the GIL held by the worker, and
+the scheduler on a shared machine); the preview refresh rate (point-colour writes per second;
+the ``af_preview`` share in the note); the end-to-end rate (pairs handed to the stage per
+second, first to last, while the recording plays at 30 fps); frames dropped; the stage's CPU
+per pair while the recording plays (what 30 fps on one core allows: 33 ms); and the time
+from the last pair to the stage's result.
 
     .venv/bin/python benchmarks/bench_interactive.py [--quick]
 """
@@ -28,6 +34,7 @@ import resource
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -54,12 +61,19 @@ def _blender():
     return bpy
 
 
-class LoopedPairs:
-    """The reflectance depth+IR pairs of a recording, looped to ``n_pairs`` at ``fps``."""
+PHASE_STREAMS = {"reflectance": ("depth", "ir"), "albedo": ("depth", "rgb")}
 
-    def __init__(self, src, n_pairs: int, fps: float = FPS):
-        self.meta = src.meta
-        self.pairs = [(d, ir) for d, ir in _pairs(src)]
+
+class LoopedPairs:
+    """A phase's depth+IR (reflectance) or depth+RGB (albedo) pairs of a recording, looped to
+    ``n_pairs`` at ``fps``."""
+
+    def __init__(self, src, phase: str, n_pairs: int, fps: float = FPS):
+        self.meta, self.phase = src.meta, phase
+        by_t: dict[float, dict] = {}
+        for fr in src.frames(phase, PHASE_STREAMS[phase]):
+            by_t.setdefault(fr.t, {})[fr.stream] = fr
+        self.pairs = [tuple(d[s] for s in PHASE_STREAMS[phase]) for _, d in sorted(by_t.items()) if len(d) == 2]
         self.n_pairs, self.fps = n_pairs, fps
 
     def frames(self, phase=None, streams=None, start=0):
@@ -68,9 +82,9 @@ class LoopedPairs:
         for k in range(self.n_pairs):
             for j, fr in enumerate(self.pairs[k % len(self.pairs)]):
                 i = 2 * k + j
-                if i < start or (streams and fr.stream not in streams) or phase not in (None, "reflectance"):
+                if i < start or (streams and fr.stream not in streams) or phase not in (None, self.phase):
                     continue
-                yield Frame(i, k / self.fps, "reflectance", fr.stream, fr.data, fr.extra)
+                yield Frame(i, k / self.fps, self.phase, fr.stream, fr.data, fr.extra)
 
     def pose_ids(self, gt_poses):
         """Depth frame ids of the loop and the true pose of each."""
@@ -78,10 +92,12 @@ class LoopedPairs:
         return ids, np.stack([gt_poses[self.pairs[k % len(self.pairs)][0].i] for k in range(self.n_pairs)])
 
 
-def _pairs(src):
-    from appfusion.core.frames import paired_depth_ir
+@dataclass
+class _Clusters:
+    """What the albedo stage reads of the IR stage's result: labels (N,) and alphas (K,)."""
 
-    return paired_depth_ir(src.frames("reflectance", ("depth", "ir")))
+    labels: np.ndarray
+    alpha: np.ndarray
 
 
 def _recording() -> Path:
@@ -105,15 +121,21 @@ def _drive(bpy, sess, stage: str, rate: float | None, threaded: bool | None = No
     live.preview.refresh_times.clear()
     live.preview.appearance_times.clear()
     sess.source.rate = rate
+    feed = sess.source
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
     runner.start_stage(scene, stage, threaded=threaded)
-    worker = live.worker
+    clock = time.pthread_getcpuclockid(live.worker.ident) if live.worker is not None else None
     waits, cpu = [], []
+    stream_cpu_s = stream_wall_s = None
     t0 = time.perf_counter()
     while True:
         t_tick, c_tick = time.perf_counter(), time.thread_time()
         running = runner.tick(scene, BUDGET_S)
         cpu.append(time.thread_time() - c_tick)
+        if stream_cpu_s is None and not feed.streaming and feed.stats.delivered == feed.stats.released > 0:
+            # every frame of the recording handed over: the stage's CPU while it played
+            stream_cpu_s = time.clock_gettime(clock) if clock is not None else sum(cpu)
+            stream_wall_s = time.perf_counter() - t0
         if not running:
             break
         nap = max(0.0, TIMER_S - (time.perf_counter() - t_tick))   # the timer's period
@@ -124,20 +146,24 @@ def _drive(bpy, sess, stage: str, rate: float | None, threaded: bool | None = No
     t_done = time.monotonic()
     ru1 = resource.getrusage(resource.RUSAGE_SELF)
     process_cpu_s = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
+    stream_cpu_s = sum(cpu) if stream_cpu_s is None else stream_cpu_s     # the stage ended with the stream
+    stream_wall_s = wall if stream_wall_s is None else stream_wall_s
     stats = sess.source.stats
     out = {"wall_s": wall, "ticks_ms": np.array(live.tick_times_s) * 1e3, "waits_ms": np.array(waits) * 1e3,
            "cpu_ms": np.array(cpu) * 1e3, "process_cores": process_cpu_s / wall,
-           "stage_cpu_s": worker.cpu_s if worker is not None else sum(cpu),
+           "stage_cpu_s": stream_cpu_s, "stream_wall_s": stream_wall_s,
            "pairs": stats.delivered // 2, "dropped": stats.dropped, "stream_fps": stats.stream_fps(),
            "finish_s": t_done - stats.last_depth_t if stats.last_depth_t is not None else float("nan"),
-           "refresh_hz": _rate(live.preview.refresh_times), "appearance_hz": _rate(live.preview.appearance_times),
+           "refresh_hz": _rate(live.preview.refresh_times, t0 + stream_wall_s),
+           "appearance_hz": _rate(live.preview.appearance_times, t0 + stream_wall_s),
            "result": sess.results.get(stage), "error": live.error}
     runner.close(scene)
     return out
 
 
-def _rate(times: list[float]) -> float:
-    """Events per second from the first to the last (the stage's running time, not its start)."""
+def _rate(times: list[float], until: float) -> float:
+    """Events per second from the first to the last one up to ``until`` (while the recording plays)."""
+    times = [t for t in times if t <= until]
     return (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
 
 
@@ -157,15 +183,16 @@ def _metrics(tag: str, r: dict, n_pairs: int) -> list[Metric]:
                min=float(w.min()), max=float(w.max()), runs=len(w),
                note="overshoot of the 20 ms sleep between ticks: the GIL held by other threads, the scheduler"),
         Metric(f"{tag}: preview refresh rate", r["refresh_hz"], "Hz", target=">= 5",
-               note=f"point-colour writes; af_preview (labels / rho_d) {r['appearance_hz']:.1f} Hz of them"),
+               note=f"point-colour writes while the recording plays; af_preview (labels / rho_d) "
+                    f"{r['appearance_hz']:.1f} Hz of them, the rest coverage"),
         Metric(f"{tag}: end-to-end frames per second", r["stream_fps"], "fps", target=f">= {FPS:g}",
                paper="7-16", note=note + f"; {r['pairs'] / r['wall_s']:.1f} fps over the whole run",
                extra={"dropped_frames": r["dropped"], "pairs_fused": r["pairs"]}),
         Metric(f"{tag}: frames dropped", r["dropped"], "frames", target="0", note=f"of {2 * n_pairs}"),
-        Metric(f"{tag}: stage CPU per pair", 1e3 * r["stage_cpu_s"] / max(r["pairs"], 1), "ms",
-               target=f"<= {1e3 / FPS:.0f}",
-               note=f"the stage's thread; the process used {r['process_cores']:.2f} cores while it ran "
-                    "(2 here, shared)"),
+        Metric(f"{tag}: stage CPU per pair while the recording plays", 1e3 * r["stage_cpu_s"] / max(r["pairs"], 1),
+               "ms", target=f"<= {1e3 / FPS:.0f}",
+               note=f"CPU time of the stage's thread until the last frame was handed over "
+                    f"({r['stream_wall_s']:.1f} s); the process used {r['process_cores']:.2f} of the 2 shared cores"),
         Metric(f"{tag}: last pair to the stage's result", r["finish_s"], "s",
                note="the final cluster refresh and the result's views"),
     ]
@@ -186,24 +213,36 @@ def _dense_geometry(src, loop: LoopedPairs, n: int):
     return GeometryResult(P.astype(np.float32), N.astype(np.float32), V, F, ids, ids / 2 / FPS, poses, True)
 
 
-def _reflectance_rows(bpy, src, loop: LoopedPairs, n: int, workdir: Path, n_pairs: int) -> list[Metric]:
-    """The IR stage at n points: a warm-up, then the worker thread (default) and the main thread."""
+def _stage_rows(bpy, src, stage: str, n: int, workdir: Path, n_pairs: int, both: bool) -> list[Metric]:
+    """``stage`` (reflectance or albedo) at n points on its looped phase: an unpaced warm-up,
+    then the worker thread (the default) and, if ``both``, the main thread."""
     from appfusion.appfusion_addon.playback import FeedSource
     from appfusion.core.session import Session, Settings
+    from appfusion.core.sphere_map import equirect_to_squares
+    from test_interactive_support import FakeEnvironment
 
+    loop = LoopedPairs(src, stage, n_pairs)
     sess = Session(FeedSource(loop, rate=None), Settings(n_points=n), workdir=workdir)
-    sess.results["geometry"], sess.done = _dense_geometry(src, loop, n), ["geometry"]
+    sess.results["geometry"] = _dense_geometry(src, loop, n)
+    sess.done = ["geometry"]
+    if stage == "albedo":
+        equi = np.asarray(src.groundtruth.environment, np.float32)
+        sess.results["environment"] = FakeEnvironment(equirect_to_squares(equi, 32), equi)
+        sess.results["reflectance"] = _Clusters((np.arange(n) % 3).astype(np.int32), np.float32([0.05, 0.2, 0.5]))
+        sess.done += ["environment", "reflectance"]
 
-    def again(threaded):
-        sess.done.remove("reflectance")
-        for p in (workdir / "state").glob("reflectance*"):
+    def run(rate, threaded):
+        if stage in sess.done:
+            sess.done.remove(stage)
+        for p in (workdir / "state").glob(f"{stage}*"):
             p.unlink()
-        return _drive(bpy, sess, "reflectance", 1.0, threaded)
+        return _drive(bpy, sess, stage, rate, threaded)
 
-    warm = _drive(bpy, sess, "reflectance", None, threaded=False)          # compiles the kernels
-    tag = f"reflectance N={n}"
-    out = _metrics(f"{tag}, worker thread (default)", again(None), n_pairs)
-    out += _metrics(f"{tag}, main thread (batch stepping)", again(False), n_pairs)
+    warm = run(None, False)          # compiles the kernels
+    tag = f"{stage} N={n}"
+    out = _metrics(f"{tag}, worker thread (default)", run(1.0, None), n_pairs)
+    if both:
+        out += _metrics(f"{tag}, main thread (batch stepping)", run(1.0, False), n_pairs)
     out.append(Metric(f"{tag}: warm-up run (first kernels compiled)", warm["wall_s"], "s",
                       note=f"longest tick {warm['ticks_ms'].max() / 1e3:.1f} s: a unit that compiles"))
     return out
@@ -227,10 +266,10 @@ def collect(quick: bool) -> list[Metric]:
         out += _metrics("synthetic 5 ms/pair", _drive(bpy, sess, "reflectance", 1.0), n_pairs)
 
         src = RecordingSource(_recording())
-        loop = LoopedPairs(src, n_pairs)
         n_mesh = len(src.groundtruth.object["vertices"])
         for n in (N_POINTS,) if quick else (n_mesh, N_POINTS):
-            out += _reflectance_rows(bpy, src, loop, n, Path(tmp) / f"refl-{n}", n_pairs)
+            out += _stage_rows(bpy, src, "reflectance", n, Path(tmp) / f"refl-{n}", n_pairs, both=not quick)
+        out += _stage_rows(bpy, src, "albedo", N_POINTS, Path(tmp) / "albedo", n_pairs, both=not quick)
     return out
 
 
