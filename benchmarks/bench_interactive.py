@@ -22,9 +22,9 @@ Per row: main-thread time per tick (p50, p95; max in min..max) and its CPU time;
 thread's wait to start a tick (the 20 ms sleep's overshoot: the GIL held by the worker, and
 the scheduler on a shared machine); the preview refresh rate (point-colour writes per second;
 the ``af_preview`` share in the note); the end-to-end rate (pairs handed to the stage per
-second, first to last, while the recording plays at 30 fps); frames dropped; the stage's CPU
-per pair while the recording plays (what 30 fps on one core allows: 33 ms); and the time
-from the last pair to the stage's result.
+second, first to last, while the recording plays at 30 fps); frames dropped; the process's
+CPU per pair while the recording plays (all threads; 2 cores at 30 fps allow 67 ms, the
+stage's own thread in the note); and the time from the last pair to the stage's result.
 
     .venv/bin/python benchmarks/bench_interactive.py [--quick]
 """
@@ -122,20 +122,22 @@ def _drive(bpy, sess, stage: str, rate: float | None, threaded: bool | None = No
     live.preview.appearance_times.clear()
     sess.source.rate = rate
     feed = sess.source
-    ru0 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu0 = _process_cpu_s()
     runner.start_stage(scene, stage, threaded=threaded)
     clock = time.pthread_getcpuclockid(live.worker.ident) if live.worker is not None else None
     waits, cpu = [], []
-    stream_cpu_s = stream_wall_s = None
+    stream_cpu_s = stream_wall_s = stream_process_s = None
+    stage_cpu_s = 0.0
     t0 = time.perf_counter()
     while True:
         t_tick, c_tick = time.perf_counter(), time.thread_time()
         running = runner.tick(scene, BUDGET_S)
         cpu.append(time.thread_time() - c_tick)
+        stage_cpu_s = _thread_cpu_s(clock, stage_cpu_s) if clock is not None else sum(cpu)
         if stream_cpu_s is None and not feed.streaming and feed.stats.delivered == feed.stats.released > 0:
             # every frame of the recording handed over: the stage's CPU while it played
-            stream_cpu_s = time.clock_gettime(clock) if clock is not None else sum(cpu)
-            stream_wall_s = time.perf_counter() - t0
+            stream_cpu_s = stage_cpu_s
+            stream_wall_s, stream_process_s = time.perf_counter() - t0, _process_cpu_s() - cpu0
         if not running:
             break
         nap = max(0.0, TIMER_S - (time.perf_counter() - t_tick))   # the timer's period
@@ -144,14 +146,12 @@ def _drive(bpy, sess, stage: str, rate: float | None, threaded: bool | None = No
         waits.append(time.perf_counter() - t_nap - nap)
     wall = time.perf_counter() - t0
     t_done = time.monotonic()
-    ru1 = resource.getrusage(resource.RUSAGE_SELF)
-    process_cpu_s = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
-    stream_cpu_s = sum(cpu) if stream_cpu_s is None else stream_cpu_s     # the stage ended with the stream
-    stream_wall_s = wall if stream_wall_s is None else stream_wall_s
+    if stream_cpu_s is None:                    # the stage ended with the stream
+        stream_cpu_s, stream_wall_s, stream_process_s = stage_cpu_s, wall, _process_cpu_s() - cpu0
     stats = sess.source.stats
     out = {"wall_s": wall, "ticks_ms": np.array(live.tick_times_s) * 1e3, "waits_ms": np.array(waits) * 1e3,
-           "cpu_ms": np.array(cpu) * 1e3, "process_cores": process_cpu_s / wall,
-           "stage_cpu_s": stream_cpu_s, "stream_wall_s": stream_wall_s,
+           "cpu_ms": np.array(cpu) * 1e3, "stage_cpu_s": stream_cpu_s, "stream_wall_s": stream_wall_s,
+           "process_cpu_s": stream_process_s,
            "pairs": stats.delivered // 2, "dropped": stats.dropped, "stream_fps": stats.stream_fps(),
            "finish_s": t_done - stats.last_depth_t if stats.last_depth_t is not None else float("nan"),
            "refresh_hz": _rate(live.preview.refresh_times, t0 + stream_wall_s),
@@ -159,6 +159,19 @@ def _drive(bpy, sess, stage: str, rate: float | None, threaded: bool | None = No
            "result": sess.results.get(stage), "error": live.error}
     runner.close(scene)
     return out
+
+
+def _thread_cpu_s(clock: int, last: float) -> float:
+    """CPU seconds of the thread behind ``clock``; ``last`` once it has ended."""
+    try:
+        return time.clock_gettime(clock)
+    except OSError:
+        return last
+
+
+def _process_cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
 
 
 def _rate(times: list[float], until: float) -> float:
@@ -189,10 +202,11 @@ def _metrics(tag: str, r: dict, n_pairs: int) -> list[Metric]:
                paper="7-16", note=note + f"; {r['pairs'] / r['wall_s']:.1f} fps over the whole run",
                extra={"dropped_frames": r["dropped"], "pairs_fused": r["pairs"]}),
         Metric(f"{tag}: frames dropped", r["dropped"], "frames", target="0", note=f"of {2 * n_pairs}"),
-        Metric(f"{tag}: stage CPU per pair while the recording plays", 1e3 * r["stage_cpu_s"] / max(r["pairs"], 1),
-               "ms", target=f"<= {1e3 / FPS:.0f}",
-               note=f"CPU time of the stage's thread until the last frame was handed over "
-                    f"({r['stream_wall_s']:.1f} s); the process used {r['process_cores']:.2f} of the 2 shared cores"),
+        Metric(f"{tag}: process CPU per pair while the recording plays", 1e3 * r["process_cpu_s"] / max(r["pairs"], 1),
+               "ms", target=f"<= {2e3 / FPS:.0f}",
+               note=f"all threads (the stage's {1e3 * r['stage_cpu_s'] / max(r['pairs'], 1):.1f} ms, XLA's, the "
+                    f"reader's, the ticks') until the last frame was handed over ({r['stream_wall_s']:.1f} s): "
+                    f"{r['process_cpu_s'] / r['stream_wall_s']:.2f} of the 2 shared cores; 2 cores at 30 fps allow 67 ms"),
         Metric(f"{tag}: last pair to the stage's result", r["finish_s"], "s",
                note="the final cluster refresh and the result's views"),
     ]
