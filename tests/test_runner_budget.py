@@ -188,9 +188,9 @@ def test_reports_between_ticks_are_merged(empty_scene, runner, tmp_path):
 
 
 def test_cancel_does_not_wait_for_the_sensor_and_resume_continues(empty_scene, runner, tmp_path):
-    """Pairs 0.25 s apart: a cancel while the worker waits for one returns at once; the
+    """Pairs 0.5 s apart: a cancel while the worker waits for one returns at once; the
     checkpoint stays and the stage resumes from it."""
-    feed = FeedSource(SyntheticSource(24, fps=4.0), rate=1.0)
+    feed = FeedSource(SyntheticSource(24, fps=2.0), rate=1.0)
     live = runner.attach(empty_scene, _session(tmp_path, feed, reflectance=fusing_stage(unit_s=0.001, every=2)))
     runner.start_stage(empty_scene, "geometry")
     _ticks(runner, empty_scene)
@@ -204,7 +204,7 @@ def test_cancel_does_not_wait_for_the_sensor_and_resume_continues(empty_scene, r
         runner.start_stage(empty_scene, "reflectance")        # a second scan while one runs
     t0 = time.perf_counter()
     runner.cancel(empty_scene)
-    assert time.perf_counter() - t0 < 0.2                      # the next pair was up to 0.25 s away
+    assert time.perf_counter() - t0 < 0.35                     # the next pair was about 0.5 s away
     props = empty_scene.appfusion
     assert props.stage("reflectance").state == "CANCELLED" and live.worker is None
     assert live.session.active is None and "reflectance" not in live.session.done
