@@ -28,7 +28,7 @@ from typing import Callable, Iterator
 
 from ..core.frames import Frame, FrameSource
 
-# Frames: about a second of depth+video at 30 fps (~40 MB), so that a stage absorbs one long
+# Frames: about a second of depth+video at 30 fps (40-50 MB), so that a stage absorbs one long
 # unit (a cluster refresh or a checkpoint, 0.1-0.5 s at 100k points) and catches up.
 DEFAULT_CAPACITY = 64
 FPS_WINDOW_S = 2.0
