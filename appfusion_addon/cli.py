@@ -83,6 +83,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--presets", default=None)
     ev.add_argument("--json", type=Path, default=None)
     ev.add_argument("--quick", action="store_true")
+    ev.add_argument("--no-render", action="store_true", help="skip the render-PSNR comparison in Cycles")
     return ap
 
 
@@ -161,7 +162,7 @@ def _cmd_evaluate(args) -> int:
     from ..benchmarks import evaluate
 
     presets = args.presets.split(",") if args.presets else None
-    return evaluate.main(presets=presets, json_path=args.json, quick=args.quick)
+    return evaluate.main(presets=presets, json_path=args.json, quick=args.quick, render=not args.no_render)
 
 
 COMMANDS = {"test": _cmd_test, "simulate": _cmd_simulate, "import": _cmd_import, "scan": _cmd_scan,

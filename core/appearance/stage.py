@@ -4,14 +4,17 @@ Pass 1 registers every calibrated RGB pixel of the "albedo" phase to its sample 
 and feeds L / D into the point's histograms (:mod:`.rho_d`); rho_d is their 10th
 percentile. Pass 2 goes over the frames again with rho_d fixed and accumulates the
 least-squares sums of eq. 8 per cluster (:mod:`.rho_s`). Option ``refine`` (default 0)
-adds that many alternations: rho_d again from (L - S rho_s) / D, then rho_s again.
+adds that many alternations: rho_d again from (L - S rho_s) / D, then rho_s again. With
+the highlights taken out, those rho_d passes read the ``refine_percentile`` (default 0.5):
+a low percentile guards against highlights, and once they are gone it only reads the
+noise's low tail (biased low, the more so the fewer frames saw the point).
 
 Per frame in pass 2 at most ``rho_s_samples`` (default 4096) visible points, drawn at
 random with the frame index as seed, are evaluated, so the integrator's cost per frame
 is fixed; eq. 8's sums stay unbiased. D is evaluated once per point.
 
 Options (``Settings.options["albedo"]``): rho_s_samples, refine, percentile (default
-0.1, the paper's), min_cos (grazing samples rejected, default 0.3), checkpoint_every
+0.1, the paper's), refine_percentile, min_cos (grazing samples rejected, default 0.3), checkpoint_every
 (frames, default 20).
 """
 from __future__ import annotations
@@ -132,8 +135,10 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     budget = int(opt("rho_s_samples", 4096))
     refine = int(opt("refine", 0))
     q = float(opt("percentile", 0.1))
-    if not 0.0 < q < 1.0:
-        raise ValueError(f"albedo option percentile={q}: must be between 0 and 1")
+    q_refine = float(opt("refine_percentile", 0.5))
+    for name, v in (("percentile", q), ("refine_percentile", q_refine)):
+        if not 0.0 < v < 1.0:
+            raise ValueError(f"albedo option {name}={v}: must be between 0 and 1")
     every = int(opt("checkpoint_every", 20))
     labels = np.asarray(refl.labels, np.int32)
     alpha = np.asarray(refl.alpha, np.float32)
@@ -197,7 +202,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
             preview = {}
             if state["done_in_pass"] % 10 == 0:
                 if kind == "rho_d":
-                    r, _ = hist.percentile(q)
+                    r, _ = hist.percentile(q_refine if with_spec else q)
                     preview = {"rho_d": r, "colour": np.clip(r * D, 0, None).astype(np.float32)}
                 else:
                     rs, _, _ = sums.solve()
@@ -208,7 +213,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
             yield Progress(STAGE, min(frac, 1.0), f"{kind} pass {state['pass'] + 1}/{len(passes)}: "
                            f"frame {state['done_in_pass']}/{n_total}", preview)
         if kind == "rho_d":
-            rho_d, seen = hist.percentile(q)
+            rho_d, seen = hist.percentile(q_refine if with_spec else q)
         else:
             rho_s, _, _ = sums.solve()
         state["pass"] += 1
