@@ -59,19 +59,53 @@ class RhoDHistogram:
 
         Unseen points get 0 and mask False: the finalize stage fills them.
         """
-        c = self.counts.astype(np.float32)
-        tot = c.sum(-1, keepdims=True)
-        cum = np.cumsum(c, -1)
-        target = q * tot
-        # First bin whose cumulative count reaches the target, then the fraction inside it.
-        k = np.minimum((cum < target).sum(-1), N_BINS - 1)
-        below = np.take_along_axis(cum, k[..., None], -1)[..., 0] - np.take_along_axis(c, k[..., None], -1)[..., 0]
-        inbin = np.take_along_axis(c, k[..., None], -1)[..., 0]
-        frac = np.clip((target[..., 0] - below) / np.maximum(inbin, 1.0), 0.0, 1.0)
+        if not 0.0 <= q <= 1.0:
+            raise ValueError(f"RhoDHistogram.percentile: q={q} must be between 0 and 1")
+        n = len(self.counts)
+        rows = self.counts.reshape(n * 3, N_BINS)
+        k = np.empty(n * 3, np.int64)
+        frac = np.empty(n * 3, np.float32)
+        tot = np.empty(n * 3, np.float32)
+        for a in range(0, len(rows), _CHUNK_ROWS):
+            k[a:a + _CHUNK_ROWS], frac[a:a + _CHUNK_ROWS], tot[a:a + _CHUNK_ROWS] = \
+                _crossing(rows[a:a + _CHUNK_ROWS], np.float32(q))
         width = (LOG2_HI - LOG2_LO) / N_BINS
-        rho = np.exp2(LOG2_LO + (k + frac) * width)
-        seen = tot[:, :, 0].min(-1) > 0
+        rho = np.exp2(LOG2_LO + (k + frac) * width).reshape(n, 3)
+        seen = tot.reshape(n, 3).min(-1) > 0
         return np.where(seen[:, None], rho, 0.0).astype(np.float32), seen
+
+
+# The percentile's search runs in two levels, blocks of _BLOCK bins and then the bins of one
+# block, with the cumulative counts as float32 matrix products (exact: counts stay below 2^24),
+# over _CHUNK_ROWS histogram rows at a time so that the temporaries stay in the cache. numpy's
+# cumulative sum along 128-long rows costs 10x more, and whole-array temporaries are 150 MB.
+_BLOCK = 16
+_N_BLOCKS = N_BINS // _BLOCK
+_CHUNK_ROWS = 8192
+# (N_BINS, N_BLOCKS + 1): column j sums the bins of the blocks before block j (column 0 is
+# zero, the last column the row's total).
+_BEFORE_BLOCK = (np.arange(N_BINS)[:, None] // _BLOCK < np.arange(_N_BLOCKS + 1)[None, :]).astype(np.float32)
+_UP_TO_BIN = np.triu(np.ones((_BLOCK, _BLOCK), np.float32))   # (BLOCK, BLOCK) inclusive prefix sums
+
+
+def _crossing(counts: np.ndarray, q: np.float32) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """counts (R, N_BINS) uint16, 0 <= q <= 1 -> per row: the first bin k whose cumulative count
+    reaches q of the total, the fraction of bin k's count below that target, and the total
+    ((R,) int64, float32, float32)."""
+    r = np.arange(len(counts))
+    before = counts.astype(np.float32) @ _BEFORE_BLOCK                  # (R, N_BLOCKS + 1)
+    tot = before[:, -1]
+    target = q * tot
+    # The first block, then bin, whose cumulative count reaches the target: one always does, the
+    # row's total being at least q of itself (argmax finds the first True).
+    j = np.argmax(before[:, 1:] >= target[:, None], 1)
+    inside = counts.reshape(len(counts), _N_BLOCKS, _BLOCK)[r, j].astype(np.float32)   # (R, BLOCK)
+    cum = before[r, j][:, None] + inside @ _UP_TO_BIN
+    kk = np.argmax(cum >= target[:, None], 1)
+    inbin = inside[r, kk]
+    below = cum[r, kk] - inbin
+    frac = np.clip((target - below) / np.maximum(inbin, np.float32(1.0)), 0.0, 1.0)
+    return j * _BLOCK + kk, frac, tot
 
 
 def ratio_bin(ratio: np.ndarray) -> np.ndarray:
