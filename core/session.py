@@ -21,6 +21,7 @@ import dataclasses
 import importlib
 import json
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -111,6 +112,12 @@ def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
         raise ValueError(f"{name}={value}: must be between {lo} and {hi}")
 
 
+# Checkpoint writes are spaced so that their CPU time (74 MB at 100k points: 0.1-0.3 s, the
+# zip's CRC, copies and the write) stays under this share of the time: big states are written
+# every second or few, small ones (tests, a short stage) at every call.
+CHECKPOINT_SHARE = 0.1
+
+
 @dataclass
 class StageContext:
     """Everything a stage may read, plus where it saves a checkpoint."""
@@ -122,15 +129,68 @@ class StageContext:
     workdir: Path | None = None
     checkpoint: dict | None = None
     warnings: list[str] = field(default_factory=list)
+    _writer: threading.Thread | None = field(default=None, repr=False)
+    _write_error: BaseException | None = field(default=None, repr=False)
+    _unwritten: dict | None = field(default=None, repr=False)    # the latest state, not on disk yet
+    _next_write_t: float = field(default=-np.inf, repr=False)   # monotonic time the next write may start
 
     def warn(self, message: str) -> None:
         self.warnings.append(message)
 
     def save_checkpoint(self, data: dict) -> None:
-        """Persist mid-stage state (arrays and JSON-able scalars) so the stage can resume."""
+        """Persist mid-stage state (arrays and JSON-able scalars) so the stage can resume.
+
+        The arrays must not change after the call (pass copies of running arrays): the state
+        is written to ``state/<stage>.checkpoint.npz`` in a writer thread while the frame loop
+        goes on. A call while a write runs, or sooner than the spacing that keeps writes to
+        CHECKPOINT_SHARE of the time, only keeps the state: the next write takes the latest,
+        and so does the stage's cancel (:meth:`flush_checkpoint`). Frames come from the
+        recording, so a state not written yet costs time on resuming, never a captured frame.
+        A failed write raises at the next call.
+        """
         self.checkpoint = data
-        if self.workdir is not None:
-            save_arrays(self.workdir / "state" / f"{self.stage}.checkpoint", data)
+        if self.workdir is None:
+            return
+        members = _npz_members(data)           # bad input raises here, in the stage
+        self._raise_write_error()
+        self._unwritten = members
+        if (self._writer is None or not self._writer.is_alive()) and time.monotonic() >= self._next_write_t:
+            self._start_write()
+
+    def flush_checkpoint(self, keep: bool = True) -> None:
+        """Wait for the write in progress (raising its error); then write the latest state if it
+        is not on disk yet (``keep``: a cancelled or failed stage) or drop it (a finished one)."""
+        if self._writer is not None:
+            self._writer.join()
+            self._writer = None
+        members, self._unwritten = self._unwritten, None
+        self._raise_write_error()
+        if keep and members is not None:
+            _write_npz(self._checkpoint_stem(), members)
+
+    def _checkpoint_stem(self) -> Path:
+        return self.workdir / "state" / f"{self.stage}.checkpoint"
+
+    def _start_write(self) -> None:
+        members, self._unwritten = self._unwritten, None
+        t0 = time.monotonic()
+
+        def write() -> None:
+            cpu0 = time.thread_time()
+            try:
+                _write_npz(self._checkpoint_stem(), members)
+            except BaseException as e:  # noqa: BLE001 - raised in the stage's thread at its next call
+                self._write_error = e
+            self._next_write_t = t0 + (time.thread_time() - cpu0) / CHECKPOINT_SHARE
+
+        # Not a daemon: a process that exits during a write lets it finish.
+        self._writer = threading.Thread(target=write, name=f"appfusion-checkpoint-{self.stage}")
+        self._writer.start()
+
+    def _raise_write_error(self) -> None:
+        e, self._write_error = self._write_error, None
+        if e is not None:
+            raise e
 
 
 # ---------------------------------------------------------------- persistence
@@ -142,14 +202,23 @@ def save_arrays(stem: Path, data: dict) -> None:
     as ``next_frame`` are replaced together: a crash leaves the old state or the new one,
     never a mix.
     """
-    stem.parent.mkdir(parents=True, exist_ok=True)
+    _write_npz(stem, _npz_members(data))
+
+
+def _npz_members(data: dict) -> dict[str, np.ndarray]:
+    """The members of ``data``'s npz: its arrays, and its other values as JSON in ``__json__``."""
     arrays = {k: v for k, v in data.items() if isinstance(v, np.ndarray)}
     plain = {k: v for k, v in data.items() if not isinstance(v, np.ndarray)}
     if "__json__" in arrays:
         raise ValueError("'__json__' is reserved in session state")
+    return {"__json__": np.array(json.dumps(plain, default=_json_default)), **arrays}
+
+
+def _write_npz(stem: Path, members: dict[str, np.ndarray]) -> None:
+    stem.parent.mkdir(parents=True, exist_ok=True)
     tmp = stem.with_name(stem.name + ".tmp.npz")
     with open(tmp, "wb") as f:
-        np.savez(f, __json__=np.array(json.dumps(plain, default=_json_default)), **arrays)
+        np.savez(f, **members)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, stem.with_name(stem.name + ".npz"))
@@ -247,6 +316,11 @@ class Session:
         if not ok:
             raise StageOrderError(why)
         impl = self._impls.get(stage) or _load_impl(stage)
+        if self._ctx is not None:     # a stage that raised may still be writing its checkpoint
+            try:
+                self._ctx.flush_checkpoint(keep=False)
+            except Exception:  # noqa: BLE001 - that stage's failure was reported; this one starts afresh
+                pass
         checkpoint = load_arrays(self.workdir / "state" / f"{stage}.checkpoint") if self.workdir else None
         self._ctx = StageContext(stage, self.source, self.settings, self.results, self.workdir, checkpoint)
         self._gen = impl(self._ctx)
@@ -282,6 +356,7 @@ class Session:
     def _finish(self, result: Any) -> None:
         stage = self.active
         assert stage is not None and self._ctx is not None
+        self._ctx.flush_checkpoint(keep=False)     # before the file goes: no write may follow
         self.results[stage] = result
         if stage not in self.done:
             self.done.append(stage)
@@ -296,10 +371,14 @@ class Session:
             self.save()
 
     def cancel(self) -> None:
-        """Stop the active stage; its checkpoint (if it saved one) stays for resuming."""
-        if self._gen is not None:
-            self._gen.close()
-        self.active, self._gen = None, None
+        """Stop the active stage; its latest checkpoint (if it saved one) is written and stays for
+        resuming."""
+        gen, self.active, self._gen = self._gen, None, None
+        if gen is not None:
+            try:
+                gen.close()
+            finally:
+                self._ctx.flush_checkpoint()
 
     def run_stage(self, stage: str) -> Iterator[Progress]:
         """Run one stage to the end, yielding its progress."""

@@ -8,7 +8,7 @@ from appfusion.core.brdf import synth
 from appfusion.core.brdf.stage import ReflectanceResult, run_reflectance
 from appfusion.core.calib.stage import run_calibrate
 from appfusion.core.frames import Frame
-from appfusion.core.session import Settings, StageContext
+from appfusion.core.session import Session, Settings, StageContext, load_arrays
 from test_geometry_scene import look_at
 
 K_D = [[580.0, 0, 319.5], [0, 580.0, 239.5], [0, 0, 1]]
@@ -115,6 +115,36 @@ def test_reflectance_stage_fits_alpha_and_resumes(tmp_path):
     res3, _ = _run(run_reflectance(ctx3))
     assert res3.n_frames == 12
     np.testing.assert_allclose(res3.leaf_sums, res.leaf_sums, rtol=1e-4, atol=1e-3)
+
+
+def test_refreshes_wait_for_frames_and_recording_time_and_a_cancel_keeps_what_was_fused(tmp_path):
+    src = SphereSource()                           # 12 pairs, 1 s apart
+    geo = _geometry(src)
+    opts = {"reflectance": {**OPTS["reflectance"], "refresh_every": 2, "refresh_s": 3.0, "checkpoint_every": 100}}
+    settings = Settings(n_points=3000, n_clusters=1, options=opts)
+    ref, prog = _run(run_reflectance(StageContext("reflectance", src, settings, {"geometry": geo})))
+    # frames fused at each refresh: at least 2 frames and 3 s of the recording after the last one
+    assert [k + 1 for k, p in enumerate(prog[:-1]) if "labels" in p.preview] == [2, 5, 8, 11]
+    assert "labels" in prog[-1].preview and ref.n_frames == 12
+
+    sess = Session(src, settings, workdir=tmp_path)
+    sess.results["geometry"], sess.done = geo, ["geometry"]
+    sess.start("reflectance")
+    for _ in range(6):
+        sess.step(0.0)
+    sess.cancel()                                  # no periodic checkpoint yet: the cancel writes one
+    ck = load_arrays(tmp_path / "state" / "reflectance.checkpoint")
+    assert (ck["n_frames"], ck["next_frame"], ck["refreshed_n"], ck["refreshed_t"]) == (6, 12, 5, 4.0)
+    sess.start("reflectance")                      # resumes there, and refreshes where the whole run did
+    resumed = []
+    while sess.active:
+        p = sess.step(0.0)            # None once the stage has returned
+        if p is not None:
+            resumed.append("labels" in p.preview)
+    assert [6 + k + 1 for k, r in enumerate(resumed[:-1]) if r] == [8, 11]
+    res = sess.results["reflectance"]
+    assert res.n_frames == 12
+    np.testing.assert_allclose(res.leaf_sums, ref.leaf_sums, rtol=1e-4, atol=1e-3)
 
 
 def test_stages_without_their_phase_warn_and_return_none():

@@ -1,11 +1,14 @@
 """The staged session engine with small stand-in stages (known answers)."""
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from appfusion.core.frames import Frame, paired_depth_ir
-from appfusion.core.session import Progress, Session, Settings, StageOrderError
+import appfusion.core.session as session_mod
+from appfusion.core.session import (Progress, Session, Settings, StageContext, StageOrderError,
+                                    load_arrays)
 
 
 class ListSource:
@@ -35,7 +38,7 @@ def sum_stage(ctx):
     for k, f in enumerate(frames):
         total += f.data
         count += 1
-        ctx.save_checkpoint({"total": total, "next_frame": f.i + 1, "count": count})
+        ctx.save_checkpoint({"total": total.copy(), "next_frame": f.i + 1, "count": count})
         yield Progress("geometry", (k + 1) / len(frames), f"frame {f.i}")
     return SumResult(total, count)
 
@@ -123,3 +126,63 @@ def test_paired_depth_ir_pairs_by_time():
           Frame(4, 0.2, "reflectance", "ir", None)]
     pairs = [(a.i, b.i) for a, b in paired_depth_ir(iter(fr))]
     assert pairs == [(0, 1), (3, 4)]
+
+
+class _BlockedWrites:
+    """Checkpoint writes that wait for ``release`` (a slow disk), counting what they wrote."""
+
+    def __init__(self, monkeypatch):
+        self.release, self.started, self.written = threading.Event(), threading.Event(), []
+        real = session_mod._write_npz
+
+        def write(stem, members):
+            self.started.set()
+            assert self.release.wait(10)
+            real(stem, members)
+            self.written.append(load_arrays(stem).get("next_frame"))
+        monkeypatch.setattr(session_mod, "_write_npz", write)
+
+
+def test_checkpoints_are_written_behind_the_stage_latest_first(tmp_path, monkeypatch):
+    slow = _BlockedWrites(monkeypatch)
+    ctx = StageContext("geometry", _source(), Settings(), {}, workdir=tmp_path)
+    stem = tmp_path / "state" / "geometry.checkpoint"
+    ctx.save_checkpoint({"total": np.zeros(2), "next_frame": 1})
+    assert slow.started.wait(10)
+    for k in (2, 3, 4):                      # the first write still runs: these only keep the state
+        ctx.save_checkpoint({"total": np.full(2, k), "next_frame": k})
+    assert ctx.checkpoint["next_frame"] == 4 and load_arrays(stem) is None
+    slow.release.set()
+    ctx.flush_checkpoint()                   # a cancel: the write in flight, then the latest state
+    assert slow.written == [1, 4] and load_arrays(stem)["total"].tolist() == [4, 4]
+
+
+def test_a_cancel_writes_the_latest_state_and_a_finished_stage_leaves_none(tmp_path, monkeypatch):
+    slow = _BlockedWrites(monkeypatch)
+    slow.release.set()
+    s = Session(_source(), implementations=IMPLS, workdir=tmp_path)
+    s.start("geometry")
+    for _ in range(3):
+        s.step(0.0)
+    s.cancel()
+    ck = load_arrays(tmp_path / "state" / "geometry.checkpoint")
+    assert (ck["next_frame"], ck["count"]) == (3, 3)
+    slow.release.clear()                     # the last write is still running when the stage ends
+    s.start("geometry")
+    threading.Timer(0.2, slow.release.set).start()
+    while s.active:
+        s.step(0.0)
+    assert s.results["geometry"].count == 6 and np.all(s.results["geometry"].total == sum(range(6)))
+    assert not (tmp_path / "state" / "geometry.checkpoint.npz").exists()
+
+
+def test_a_failed_checkpoint_write_raises_in_the_stage(tmp_path, monkeypatch):
+    def full(stem, members):
+        raise OSError(28, "No space left on device", str(stem))
+    monkeypatch.setattr(session_mod, "_write_npz", full)
+    ctx = StageContext("geometry", _source(), Settings(), {}, workdir=tmp_path)
+    ctx.save_checkpoint({"next_frame": 1})
+    with pytest.raises(OSError, match="No space left"):
+        ctx.flush_checkpoint()
+    with pytest.raises(ValueError, match="reserved"):   # bad input raises at once, in the stage
+        ctx.save_checkpoint({"__json__": np.zeros(1)})

@@ -4,12 +4,16 @@ Consumes the depth+IR pairs of phase "reflectance" and the geometry stage's poin
 poses. Each pair is registered to the points (``project_visible``), converted to
 reflectance with the IR calibration (the "calibrate" stage's result, else gamma = 0.9
 and a background estimated from unlit pixels) and fused into the leaf HBSABs in one
-jitted call. Every ``refresh_every`` frames the cut, clusters and alphas are refreshed
-and reported for the live preview; the leaf buffers are checkpointed so the stage can
-resume.
+jitted call. The cut, clusters and alphas are refreshed for the live preview once at
+least ``refresh_every`` frames (default 10) and ``refresh_s`` seconds of the recording
+(default 1.0) have passed since the last refresh: a refresh costs 0.1-0.5 s at 100k points,
+and the recording's clock (not the wall clock) keeps the refreshes, and so the result's
+label numbering, the same in batch and live runs. The result is a fresh refresh after the
+last frame. The leaf buffers are checkpointed every ``checkpoint_every`` frames and when
+the stage is cancelled, so that it can resume.
 
 Options (``settings.options["reflectance"]``): res, min_leaf, bistatic, diffuse,
-w_min, min_cos, refresh_every, checkpoint_every, and the reliability thresholds
+w_min, min_cos, refresh_every, refresh_s, checkpoint_every, and the reliability thresholds
 min_weight / min_coverage / w_entry.
 """
 from __future__ import annotations
@@ -86,6 +90,7 @@ class _Options:
     w_min: float
     min_cos: float
     refresh_every: int
+    refresh_s: float
     checkpoint_every: int
     cut: brdf_cut.CutConfig
 
@@ -99,7 +104,7 @@ def _options(ctx: StageContext) -> _Options:
                              min_coverage=float(o("min_coverage", 0.5)), seed=int(ctx.settings.seed))
     return _Options(res, cut.min_leaf, bool(o("bistatic", True)), str(o("diffuse", "fit")),
                     float(o("w_min", 2.0)), float(o("min_cos", 0.15)), max(1, int(o("refresh_every", 10))),
-                    max(1, int(o("checkpoint_every", 30))), cut)
+                    max(0.0, float(o("refresh_s", 1.0))), max(1, int(o("checkpoint_every", 30))), cut)
 
 
 def _expected_frames(frame_times: np.ndarray, t0: float, gap_s: float = 1.0) -> int:
@@ -147,6 +152,9 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
         bg = float(ck["background"])
     start = int(ck.get("next_frame", 0)) if resumed else 0
     n_frames = int(ck.get("n_frames", 0)) if resumed else 0
+    # the last refresh: frames fused and recording time then
+    refreshed_n = int(ck.get("refreshed_n", 0)) if resumed else 0
+    refreshed_t = float(ck.get("refreshed_t", -np.inf)) if resumed else -np.inf
     pts_j = jnp.asarray(points)
     frames_j = jnp.asarray(hbsab.local_frames(normals))
     leaf_j = jnp.asarray(tree.leaf_of_point)
@@ -163,47 +171,54 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                                 prev=clusters, restart=restart)
 
     def checkpoint() -> None:
+        # leaf_sums is a jax array: the view is never written to
         ctx.save_checkpoint({"leaf_sums": np.asarray(leaf_sums), "next_frame": next_frame,
-                             "n_frames": n_frames, "background": bg})
+                             "n_frames": n_frames, "background": bg, "refreshed_n": refreshed_n,
+                             "refreshed_t": refreshed_t})
 
-    for depth_fr, ir_fr in paired_depth_ir(ctx.source.frames(STAGE, ("depth", "ir"), start=start)):
-        next_frame = max(depth_fr.i, ir_fr.i) + 1
-        k = pose_of.get(int(depth_fr.i))
-        if expected is None:
-            expected = _expected_frames(geo.frame_times, depth_fr.t)
-        if k is None:
-            yield Progress(STAGE, min(0.99, n_frames / expected), f"frame {depth_fr.i}: not tracked, skipped")
-            continue
-        depth_m = depth_to_metres(depth_fr.data, meta["depth"])
-        ir = np.asarray(ir_fr.data)
-        if bg is None:
-            bg, how = background_from_unlit(ir, depth_m, K_ir, K_d)
-            msg = f"no IR calibration: gamma {gamma:g} and background {bg:.1f} counts {how}"
-            ctx.warn(msg)
-            warned.add(msg)
-        T = T_all[k]
-        idx, pix = project_visible(points, normals, T, K_ir, ir.shape, depth_m=depth_m, K_depth=K_d,
-                                   min_cos=opt.min_cos)
-        c = ir[pix[:, 1], pix[:, 0]].astype(np.float32)
-        m = len(idx)
-        idx_p[:m], cnt_p[:m], val_p[:m] = idx, c, True
-        val_p[m:] = False
-        emitter = T[:3, :3] @ e_depth + T[:3, 3]
-        leaf_sums = fuse_frame(leaf_sums, pts_j, frames_j, leaf_j, jnp.asarray(idx_p), jnp.asarray(cnt_p),
-                               jnp.asarray(val_p), jnp.asarray(T[:3, 3], jnp.float32),
-                               jnp.asarray(emitter, jnp.float32), jnp.float32(bg), jnp.float32(gamma),
-                               res=opt.res, min_cos=opt.min_cos, bistatic=opt.bistatic, saturation=SATURATED)
-        n_frames += 1
-        frac = min(0.99, n_frames / expected)
-        if n_frames % opt.checkpoint_every == 0:  # before yielding: a cancel keeps it
-            checkpoint()
-        if n_frames % opt.refresh_every == 0:
-            clusters = snapshot(restart=clusters is None or clusters.k < ctx.settings.n_clusters)
-            yield Progress(STAGE, frac, _summary(clusters, n_frames),
-                           preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist()},
-                           warnings=list(clusters.messages))
-        else:
-            yield Progress(STAGE, frac, f"fused IR frame {ir_fr.i} ({m} points seen)")
+    try:
+        for depth_fr, ir_fr in paired_depth_ir(ctx.source.frames(STAGE, ("depth", "ir"), start=start)):
+            next_frame = max(depth_fr.i, ir_fr.i) + 1
+            k = pose_of.get(int(depth_fr.i))
+            if expected is None:
+                expected = _expected_frames(geo.frame_times, depth_fr.t)
+            if k is None:
+                yield Progress(STAGE, min(0.99, n_frames / expected), f"frame {depth_fr.i}: not tracked, skipped")
+                continue
+            depth_m = depth_to_metres(depth_fr.data, meta["depth"])
+            ir = np.asarray(ir_fr.data)
+            if bg is None:
+                bg, how = background_from_unlit(ir, depth_m, K_ir, K_d)
+                msg = f"no IR calibration: gamma {gamma:g} and background {bg:.1f} counts {how}"
+                ctx.warn(msg)
+                warned.add(msg)
+            T = T_all[k]
+            idx, pix = project_visible(points, normals, T, K_ir, ir.shape, depth_m=depth_m, K_depth=K_d,
+                                       min_cos=opt.min_cos)
+            c = ir[pix[:, 1], pix[:, 0]].astype(np.float32)
+            m = len(idx)
+            idx_p[:m], cnt_p[:m], val_p[:m] = idx, c, True
+            val_p[m:] = False
+            emitter = T[:3, :3] @ e_depth + T[:3, 3]
+            leaf_sums = fuse_frame(leaf_sums, pts_j, frames_j, leaf_j, jnp.asarray(idx_p), jnp.asarray(cnt_p),
+                                   jnp.asarray(val_p), jnp.asarray(T[:3, 3], jnp.float32),
+                                   jnp.asarray(emitter, jnp.float32), jnp.float32(bg), jnp.float32(gamma),
+                                   res=opt.res, min_cos=opt.min_cos, bistatic=opt.bistatic, saturation=SATURATED)
+            n_frames += 1
+            frac = min(0.99, n_frames / expected)
+            if n_frames % opt.checkpoint_every == 0:
+                checkpoint()
+            if n_frames - refreshed_n >= opt.refresh_every and depth_fr.t - refreshed_t >= opt.refresh_s:
+                refreshed_n, refreshed_t = n_frames, float(depth_fr.t)
+                clusters = snapshot(restart=clusters is None or clusters.k < ctx.settings.n_clusters)
+                yield Progress(STAGE, frac, _summary(clusters, n_frames),
+                               preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist()},
+                               warnings=list(clusters.messages))
+            else:
+                yield Progress(STAGE, frac, f"fused IR frame {ir_fr.i} ({m} points seen)")
+    except GeneratorExit:      # cancelled at a yield, where the state is whole: keep what was fused
+        checkpoint()
+        raise
 
     if n_frames == 0:
         msg = "the reflectance phase has no tracked depth+IR pairs: nothing to fuse"
