@@ -31,6 +31,21 @@ def test_sphere_points_and_normals():
     assert np.degrees(np.arccos(np.clip((N * true_n).sum(1), -1, 1))).max() < 5
 
 
+def test_sample_normals_smooth_a_noisy_fused_surface():
+    # A TSDF-like sphere: vertices 0.3 mm off the surface at random, about 2.5 mm apart.
+    V, F = sphere_vertices_faces([0, 0, 0.1], 0.05, 64)
+    rng = np.random.default_rng(4)
+    u = (V - [0, 0, 0.1]) / 0.05
+    Vn = V + u * rng.normal(0, 0.0003, (len(V), 1))
+    P, N = sample_points(Vn, F, 20000, seed=2)
+    _, face, bary = sample_surface(Vn, F, 20000, np.random.default_rng(2))
+    raw = (bary[:, :, None] * vertex_normals(Vn, F)[F[face]]).sum(1)
+    raw /= np.linalg.norm(raw, axis=1, keepdims=True)
+    true_n = (P - [0, 0, 0.1]) / np.linalg.norm(P - [0, 0, 0.1], axis=1, keepdims=True)
+    rms = lambda n: np.sqrt((np.degrees(np.arccos(np.clip((n * true_n).sum(1), -1, 1))) ** 2).mean())  # noqa: E731
+    assert rms(N) < 0.5 * rms(raw), (rms(N), rms(raw))
+
+
 def test_bilateral_smooths_noise_but_keeps_a_crease():
     rng = np.random.default_rng(0)
     g = np.linspace(-0.02, 0.02, 41)

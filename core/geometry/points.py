@@ -1,16 +1,19 @@
 """The sample points of §4.1: area-uniform samples of the object mesh, smoothed normals,
 and a spatial grid for nearest-point queries.
 
-Normals come from the fused surface (area-weighted vertex normals, interpolated), then
-a bilateral filter over neighbouring samples: each normal becomes the average of its
-neighbours' weighted by distance and by how much they agree with it, so noise is
-smoothed while creases survive (the normal-domain form of [FDCO03]).
+Normals come from the fused surface: area-weighted vertex normals, bilateral-filtered
+over neighbouring vertices (each normal becomes the average of its neighbours' weighted
+by distance and by how much they agree with it, so noise is smoothed while creases
+survive: the normal-domain form of [FDCO03]), then interpolated at the samples.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+SMOOTH_RADIUS_M = 0.006   # spot's ears and legs lose detail at 8 mm; the smooth objects gain up to 12
+SMOOTH_ITERATIONS = 2
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int,
@@ -146,14 +149,23 @@ def bilateral_normals(points: np.ndarray, normals: np.ndarray, radius_m: float,
 
 
 def sample_points(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0,
-                  smooth_radius_m: float = 0.004) -> tuple[np.ndarray, np.ndarray]:
-    """§4.1's points: n area-uniform samples (n, 3) float32 and bilateral-smoothed unit normals (n, 3) float32."""
+                  smooth_radius_m: float = SMOOTH_RADIUS_M, smooth_iterations: int = SMOOTH_ITERATIONS
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """§4.1's points: n area-uniform samples (n, 3) float32 and unit normals (n, 3) float32,
+    interpolated from the mesh's bilateral-smoothed vertex normals.
+
+    The filter runs over the vertices (a few thousand for an object at 3 mm voxels) rather
+    than the samples: the same smoothing at 4 mm cost 0.3 s instead of 48 s, which affords
+    the wider, repeated pass that the TSDF's noise wants (normal error against the true
+    surface on the three-materials session: 2.84 deg RMS raw, 1.76 at 4 mm x 1, 1.21 at
+    8 mm x 2; a Ward lobe of alpha 0.05 read 0.061 through the 1.76 deg normals).
+    """
     rng = np.random.default_rng(seed)
     P, face, bary = sample_surface(vertices, faces, n, rng)
-    vn = vertex_normals(vertices, faces)
+    vn = bilateral_normals(vertices, vertex_normals(vertices, faces), smooth_radius_m,
+                           iterations=smooth_iterations)
     F = np.asarray(faces, np.int64)[face]
     Nrm = (bary[:, :, None] * vn[F]).sum(1)
     ln = np.linalg.norm(Nrm, axis=1, keepdims=True)
     Nrm = Nrm / np.where(ln > 0, ln, 1)
-    Nrm = bilateral_normals(P, Nrm, smooth_radius_m)
     return P.astype(np.float32), Nrm.astype(np.float32)

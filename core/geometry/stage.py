@@ -6,7 +6,7 @@ the capture box and sampled into the points of §4.1.
 
 Options (``ctx.settings.options["geometry"]``): any FusionParams field (voxel_m,
 depth_max_m, track_scale, iterations, outlier_m, ...), box_z_min_m (board clearance,
-default 4 mm), smooth_radius_m.
+default 4 mm), smooth_radius_m and smooth_iterations (the vertex-normal filter, 6 mm x 2).
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import numpy as np
 from ..session import Progress, StageContext
 from .fusion import ANCHORED_TRACKING, FusionParams
 from .markers import box_mask, box_overflow, crop_mesh
-from .points import sample_points
+from .points import SMOOTH_ITERATIONS, SMOOTH_RADIUS_M, sample_points
 from .tracking import track_sequence
 
 OBJECT_PHASES = ("geometry", "reflectance", "albedo")
@@ -91,7 +91,7 @@ def run_geometry(ctx: StageContext) -> Generator[Progress, None, GeometryResult 
             return None
     yield Progress("geometry", 0.995, f"sampling {ctx.settings.n_points} points")
     P, N = sample_points(V, F, int(ctx.settings.n_points), ctx.settings.seed,
-                         float(opt("smooth_radius_m", 0.004)))
+                         float(opt("smooth_radius_m", SMOOTH_RADIUS_M)), int(opt("smooth_iterations", SMOOTH_ITERATIONS)))
     T = np.array([T_board_W @ p for p in log.poses]) if log.poses else np.zeros((0, 4, 4))
     result = GeometryResult(P, N, V.astype(np.float32), F.astype(np.int32), np.asarray(log.ids, np.int64),
                             np.asarray(log.times, np.float64), T, bool(board_found),
