@@ -73,10 +73,6 @@ class AppFusionSettings(bpy.types.PropertyGroup):
     playback_rate: bpy.props.FloatProperty(
         name="Playback speed", default=1.0, min=0.0, max=16.0,
         description="Recordings play back at this multiple of their recorded rate (0: as fast as the stages go)")
-    worker_thread: bpy.props.BoolProperty(
-        name="Stages off the main thread", default=False,
-        description="Run every stage's work in a worker thread (finalize always does); the viewport never "
-                    "waits, even while a stage compiles its kernels")
     preview_view: bpy.props.EnumProperty(name="View", items=VIEW_ITEMS, default="af_preview",
                                          update=_runner_call("show_view"))
     tilt_deg: bpy.props.FloatProperty(name="Tilt (degrees)", default=0.0, min=-27.0, max=27.0,

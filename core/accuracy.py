@@ -84,13 +84,3 @@ def relative_error(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """|est - truth| / |truth| elementwise."""
     truth = np.asarray(truth, np.float64)
     return np.abs(np.asarray(est, np.float64) - truth) / np.maximum(np.abs(truth), 1e-12)
-
-
-def psnr_db(img: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None, peak: float | None = None) -> float:
-    """PSNR of img against ref over mask; peak defaults to ref's maximum over the mask."""
-    img, ref = np.asarray(img, np.float64), np.asarray(ref, np.float64)
-    m = np.ones(ref.shape[:2], bool) if mask is None else mask.astype(bool)
-    diff = (img - ref)[m]
-    mse = float(np.mean(diff ** 2))
-    peak = float(ref[m].max()) if peak is None else peak
-    return float("inf") if mse == 0 else 10.0 * np.log10(peak * peak / mse)
