@@ -1,7 +1,8 @@
 """Where the surface still lacks samples: views per sample point, counted off the main thread.
 
 The stages may send ``"coverage"`` in their preview payload (docs/architecture.md); until
-they do, the live view counts it itself. :class:`CoverageTracker` is a FeedSource observer:
+they do, the live view counts it itself (the reflectance stage does from its first frames;
+the runner then sets ``stopped``). :class:`CoverageTracker` is a FeedSource observer:
 in the reader thread it registers at most ``hz`` tracked depth frames per second to the
 sample points (``project_visible`` on the depth camera, the same visibility the stages
 use) and credits each seen point with the frames released since the last registration.
@@ -44,9 +45,10 @@ class CoverageTracker:
         self.buffer: np.ndarray | None = None
         self.total = 0
         self.version = 0
+        self.stopped = False      # the stage counts its own coverage: no more registrations
 
     def __call__(self, fr: Frame) -> None:
-        if fr.stream != "depth":
+        if self.stopped or fr.stream != "depth":
             return
         T = self.pose.get(int(fr.i))
         if T is None:

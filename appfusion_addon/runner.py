@@ -406,6 +406,8 @@ def _merge(scene, live: LiveScan, p: Progress, buffers: dict | None = None) -> N
         return
     live.pending.update(p.preview)
     live.stage_coverage = live.stage_coverage or "coverage" in p.preview
+    if live.stage_coverage and live.coverage is not None:
+        live.coverage.stopped = True     # its registrations (8 ms each at 100k points) would go unseen
     if buffers is None:
         pts = _points(live.session)
         buffers = point_buffers(p.preview, len(pts), len(props.clusters)) if pts is not None else {}

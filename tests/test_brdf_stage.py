@@ -126,6 +126,11 @@ def test_refreshes_wait_for_frames_and_recording_time_and_a_cancel_keeps_what_wa
     # frames fused at each refresh: at least 2 frames and 3 s of the recording after the last one
     assert [k + 1 for k, p in enumerate(prog[:-1]) if "labels" in p.preview] == [2, 5, 8, 11]
     assert "labels" in prog[-1].preview and ref.n_frames == 12
+    # IR samples per point every 4 frames and at each refresh, counted up frame by frame
+    cov = {k + 1: p.preview for k, p in enumerate(prog[:-1]) if "coverage" in p.preview}
+    assert sorted(cov) == [2, 4, 5, 8, 11, 12]
+    assert all(np.all(cov[a]["coverage"] <= cov[b]["coverage"]) for a, b in zip(sorted(cov), sorted(cov)[1:]))
+    assert 0 < cov[4]["samples"] == cov[4]["coverage"].sum() < cov[12]["samples"] <= 12 * 3000
 
     sess = Session(src, settings, workdir=tmp_path)
     sess.results["geometry"], sess.done = geo, ["geometry"]

@@ -19,6 +19,7 @@ Options (``Settings.options["albedo"]``): rho_s_samples, refine, percentile (def
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Generator
 
@@ -34,6 +35,9 @@ from .rho_d import RhoDHistogram
 from .rho_s import RhoSSums
 
 STAGE = "albedo"
+# The live preview (a percentile over the whole histogram: ~0.1 s at 100k points) is spaced to
+# take at most this share of the time; it never changes the result.
+PREVIEW_SHARE = 0.2
 
 
 @dataclass
@@ -169,6 +173,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                   "count": sums.count, "rho_d": rho_d, "seen_mask": seen, "rho_s": rho_s}
         ctx.save_checkpoint({**state, **{k: np.array(v) for k, v in arrays.items()}})
 
+    next_preview_t = 0.0
     while state["pass"] < len(passes):
         kind = passes[state["pass"]]
         with_spec = kind == "rho_d" and state["pass"] > 0
@@ -200,7 +205,8 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
             state["done_in_pass"] += 1
             frac = (state["pass"] + state["done_in_pass"] / max(n_total, 1)) / len(passes)
             preview = {}
-            if state["done_in_pass"] % 10 == 0:
+            if state["done_in_pass"] % 10 == 0 and time.monotonic() >= next_preview_t:
+                t_preview = time.monotonic()
                 if kind == "rho_d":
                     r, _ = hist.percentile(q_refine if with_spec else q)
                     preview = {"rho_d": r, "colour": np.clip(r * D, 0, None).astype(np.float32)}
@@ -208,6 +214,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                     rs, _, _ = sums.solve()
                     preview = {"rho_d": rho_d, "rho_s": rs,
                                "colour": (rho_d * D + rs[labels] * D).astype(np.float32)}
+                next_preview_t = t_preview + (time.monotonic() - t_preview) / PREVIEW_SHARE
             if state["done_in_pass"] % every == 0:
                 save()
             yield Progress(STAGE, min(frac, 1.0), f"{kind} pass {state['pass'] + 1}/{len(passes)}: "

@@ -9,8 +9,9 @@ least ``refresh_every`` frames (default 10) and ``refresh_s`` seconds of the rec
 (default 1.0) have passed since the last refresh: a refresh costs 0.1-0.5 s at 100k points,
 and the recording's clock (not the wall clock) keeps the refreshes, and so the result's
 label numbering, the same in batch and live runs. The result is a fresh refresh after the
-last frame. The leaf buffers are checkpointed every ``checkpoint_every`` frames and when
-the stage is cancelled, so that it can resume.
+last frame. Every COVERAGE_EVERY frames the preview carries ``"coverage"``, the IR samples
+per point so far, and ``"samples"``, their sum. The leaf buffers are checkpointed every ``checkpoint_every`` frames and
+when the stage is cancelled, so that it can resume.
 
 Options (``settings.options["reflectance"]``): res, min_leaf, bistatic, diffuse,
 w_min, min_cos, refresh_every, refresh_s, checkpoint_every, and the reliability thresholds
@@ -36,6 +37,7 @@ from .fusion import fuse_frame
 STAGE = "reflectance"
 DEFAULT_GAMMA = 0.9
 SATURATED = 1023
+COVERAGE_EVERY = 4     # frames: 7.5 Hz at 30 fps, what the live view refreshes at
 # The alpha_sigma of a cluster whose samples do not determine alpha (a singular Gauss-Newton
 # matrix, e.g. no usable entry): the width of alpha's whole admissible range, i.e. nothing
 # is known beyond the range. Such a cluster also has fit_ok False.
@@ -155,6 +157,7 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
     # the last refresh: frames fused and recording time then
     refreshed_n = int(ck.get("refreshed_n", 0)) if resumed else 0
     refreshed_t = float(ck.get("refreshed_t", -np.inf)) if resumed else -np.inf
+    coverage = np.array(ck["coverage"], np.int32) if resumed and "coverage" in ck else np.zeros(len(points), np.int32)
     pts_j = jnp.asarray(points)
     frames_j = jnp.asarray(hbsab.local_frames(normals))
     leaf_j = jnp.asarray(tree.leaf_of_point)
@@ -174,7 +177,7 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
         # leaf_sums is a jax array: the view is never written to
         ctx.save_checkpoint({"leaf_sums": np.asarray(leaf_sums), "next_frame": next_frame,
                              "n_frames": n_frames, "background": bg, "refreshed_n": refreshed_n,
-                             "refreshed_t": refreshed_t})
+                             "refreshed_t": refreshed_t, "coverage": coverage.copy()})
 
     try:
         for depth_fr, ir_fr in paired_depth_ir(ctx.source.frames(STAGE, ("depth", "ir"), start=start)):
@@ -199,6 +202,7 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
             m = len(idx)
             idx_p[:m], cnt_p[:m], val_p[:m] = idx, c, True
             val_p[m:] = False
+            coverage[idx] += 1         # idx is unique
             emitter = T[:3, :3] @ e_depth + T[:3, 3]
             leaf_sums = fuse_frame(leaf_sums, pts_j, frames_j, leaf_j, jnp.asarray(idx_p), jnp.asarray(cnt_p),
                                    jnp.asarray(val_p), jnp.asarray(T[:3, 3], jnp.float32),
@@ -212,10 +216,12 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                 refreshed_n, refreshed_t = n_frames, float(depth_fr.t)
                 clusters = snapshot(restart=clusters is None or clusters.k < ctx.settings.n_clusters)
                 yield Progress(STAGE, frac, _summary(clusters, n_frames),
-                               preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist()},
+                               preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist(),
+                                        **_coverage(coverage)},
                                warnings=list(clusters.messages))
             else:
-                yield Progress(STAGE, frac, f"fused IR frame {ir_fr.i} ({m} points seen)")
+                yield Progress(STAGE, frac, f"fused IR frame {ir_fr.i} ({m} points seen)",
+                               preview=_coverage(coverage) if n_frames % COVERAGE_EVERY == 0 else {})
     except GeneratorExit:      # cancelled at a yield, where the state is whole: keep what was fused
         checkpoint()
         raise
@@ -241,6 +247,11 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
         res=opt.res, bistatic=opt.bistatic, diffuse=opt.diffuse, w_min=opt.w_min,
         percentile=fit_cfg.percentile, gamma=gamma, background=float(bg), n_frames=n_frames,
         messages=messages + sorted(warned))
+
+
+def _coverage(coverage: np.ndarray) -> dict:
+    """The preview's ``coverage`` (a copy of the IR samples per point, (N,) int32) and ``samples``."""
+    return {"coverage": coverage.copy(), "samples": int(coverage.sum())}
 
 
 def determined_sigma(alpha_sigma: np.ndarray) -> np.ndarray:
