@@ -174,8 +174,9 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                                 prev=clusters, restart=restart)
 
     def checkpoint() -> None:
-        # leaf_sums is a jax array: the view is never written to
-        ctx.save_checkpoint({"leaf_sums": np.asarray(leaf_sums), "next_frame": next_frame,
+        # A copy: a numpy view of the jax buffer, donated by the next fuse_frame, made the
+        # sums differ from run to run (0.1% of the entries by up to 5% of the largest).
+        ctx.save_checkpoint({"leaf_sums": np.array(leaf_sums), "next_frame": next_frame,
                              "n_frames": n_frames, "background": bg, "refreshed_n": refreshed_n,
                              "refreshed_t": refreshed_t, "coverage": coverage.copy()})
 
