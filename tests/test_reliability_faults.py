@@ -156,9 +156,12 @@ def check_recording(cap: Capture, exact_damage: bool = True) -> dict:
         assert rec_ts == sorted(rec_ts) and len(set(rec_ts)) == len(rec_ts)
         lead = sum(t < rec_ts[0] for t in sent_ts) if rec_ts else len(sent_ts)
         # Before the first start-of-frame is caught nothing is synced, so a loss there cannot be
-        # counted; with bursts on, the burst can also take the second frame's start (thread timing
-        # decides which packets a burst hits, so this varies run to run).
-        assert lead <= 2, f"{stream}: {lead} frames before the first recorded one"
+        # counted: the host may join mid-frame (1), and each following frame whose start-of-frame
+        # packet a burst or a swap takes is lost unsynced too. Thread timing decides which packets
+        # the faults hit, so this varies run to run: with test_bursts' rates (a 40-packet burst at
+        # 0.002 per packet, swaps at 0.02) a start is taken with p ~ 0.12, so 4 leading frames
+        # happen in about 0.2 % of runs per stream, 5 in 0.02 %.
+        assert lead <= 4, f"{stream}: {lead} frames before the first recorded one"
         for a, b, line in zip(rec_ts, rec_ts[1:], lines[1:]):
             # by the device clock: frames the host missed during a stall were never 'sent' to it
             missing = round((b - a) / TICKS_PER_FRAME) - 1
