@@ -225,7 +225,6 @@ def cut_nodes(tree: CutTree, reliable: np.ndarray) -> np.ndarray:
     return cut[np.argsort(tree.leaf_lo[cut])]
 
 
-
 def split_units(tree: CutTree, nodes: np.ndarray, max_points: int) -> np.ndarray:
     """Each node (n,) replaced by its largest descendants holding at most max_points points
     (a leaf at worst): node ids (U,) in leaf order, covering the same leaves."""
@@ -239,6 +238,7 @@ def split_units(tree: CutTree, nodes: np.ndarray, max_points: int) -> np.ndarray
             todo += [tree.left[nd], tree.right[nd]]
     out = np.asarray(out, np.int64)
     return out[np.argsort(tree.leaf_lo[out])]
+
 
 # ---------------------------------------------------------------- clustering
 
