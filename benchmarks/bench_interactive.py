@@ -185,29 +185,29 @@ def _metrics(tag: str, r: dict, n_pairs: int) -> list[Metric]:
     busy = t[t > 0.5]
     note = f"{n_pairs} pairs at {FPS:g} fps; {r['dropped']} frames dropped" + (f"; {r['error']}" if r["error"] else "")
     return [
-        Metric(f"{tag}: main-thread time per tick p50", float(np.percentile(t, 50)), "ms", target="<= 20",
+        Metric(f"interactive: {tag}: main-thread time per tick p50", float(np.percentile(t, 50)), "ms", target="<= 20",
                min=float(t.min()), max=float(t.max()), runs=len(t), note=note),
-        Metric(f"{tag}: main-thread time per tick p95", float(np.percentile(t, 95)), "ms", target="<= 20",
+        Metric(f"interactive: {tag}: main-thread time per tick p95", float(np.percentile(t, 95)), "ms", target="<= 20",
                runs=len(t), note=f"ticks with work: p95 {np.percentile(busy, 95) if len(busy) else 0:.1f} ms"),
-        Metric(f"{tag}: main-thread CPU per tick p95", float(np.percentile(c, 95)), "ms", target="<= 20",
+        Metric(f"interactive: {tag}: main-thread CPU per tick p95", float(np.percentile(c, 95)), "ms", target="<= 20",
                min=float(c.min()), max=float(c.max()), runs=len(c),
                note="thread CPU time: the work a tick puts on the main thread, without waits"),
-        Metric(f"{tag}: main-thread wait to start a tick p95", float(np.percentile(w, 95)), "ms",
+        Metric(f"interactive: {tag}: main-thread wait to start a tick p95", float(np.percentile(w, 95)), "ms",
                min=float(w.min()), max=float(w.max()), runs=len(w),
                note="overshoot of the 20 ms sleep between ticks: the GIL held by other threads, the scheduler"),
-        Metric(f"{tag}: preview refresh rate", r["refresh_hz"], "Hz", target=">= 5",
+        Metric(f"interactive: {tag}: preview refresh rate", r["refresh_hz"], "Hz", target=">= 5",
                note=f"point-colour writes while the recording plays; af_preview (labels / rho_d) "
                     f"{r['appearance_hz']:.1f} Hz of them, the rest coverage"),
-        Metric(f"{tag}: end-to-end frames per second", r["stream_fps"], "fps", target=f">= {FPS:g}",
+        Metric(f"interactive: {tag}: end-to-end frames per second", r["stream_fps"], "fps", target=f">= {FPS:g}",
                paper="7-16", note=note + f"; {r['pairs'] / r['wall_s']:.1f} fps over the whole run",
                extra={"dropped_frames": r["dropped"], "pairs_fused": r["pairs"]}),
-        Metric(f"{tag}: frames dropped", r["dropped"], "frames", target="0", note=f"of {2 * n_pairs}"),
-        Metric(f"{tag}: process CPU per pair while the recording plays", 1e3 * r["process_cpu_s"] / max(r["pairs"], 1),
+        Metric(f"interactive: {tag}: frames dropped", r["dropped"], "frames", target="0", note=f"of {2 * n_pairs}"),
+        Metric(f"interactive: {tag}: process CPU per pair while the recording plays", 1e3 * r["process_cpu_s"] / max(r["pairs"], 1),
                "ms", target=f"<= {2e3 / FPS:.0f}",
                note=f"all threads (the stage's {1e3 * r['stage_cpu_s'] / max(r['pairs'], 1):.1f} ms, XLA's, the "
                     f"reader's, the ticks') until the last frame was handed over ({r['stream_wall_s']:.1f} s): "
                     f"{r['process_cpu_s'] / r['stream_wall_s']:.2f} of the 2 shared cores; 2 cores at 30 fps allow 67 ms"),
-        Metric(f"{tag}: last pair to the stage's result", r["finish_s"], "s",
+        Metric(f"interactive: {tag}: last pair to the stage's result", r["finish_s"], "s",
                note="the final cluster refresh and the result's views"),
     ]
 
@@ -257,7 +257,7 @@ def _stage_rows(bpy, src, stage: str, n: int, workdir: Path, n_pairs: int, both:
     out = _metrics(f"{tag}, worker thread (default)", run(1.0, None), n_pairs)
     if both:
         out += _metrics(f"{tag}, main thread (batch stepping)", run(1.0, False), n_pairs)
-    out.append(Metric(f"{tag}: warm-up run (first kernels compiled)", warm["wall_s"], "s",
+    out.append(Metric(f"interactive: {tag}: warm-up run (first kernels compiled)", warm["wall_s"], "s",
                       note=f"longest tick {warm['ticks_ms'].max() / 1e3:.1f} s: a unit that compiles"))
     return out
 

@@ -11,7 +11,10 @@ from pathlib import Path
 from .common import Metric, format_table, write_json
 
 MODULES = ("bench_kinect", "bench_simulate", "bench_geometry", "bench_brdf", "bench_shading",
-           "bench_appearance", "bench_bake", "bench_pipeline")
+           "bench_appearance", "bench_bake", "bench_pipeline", "bench_interactive")
+# The interactive loop plays recordings at 30 fps through the bpy wheel (about a minute even in its
+# own quick mode), which would take --quick past its 2 minutes: it runs in the full table only.
+QUICK_MODULES = tuple(m for m in MODULES if m != "bench_interactive")
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -27,7 +30,8 @@ def machine_meta() -> dict:
             "python": platform.python_version()}
 
 
-def main(quick: bool = False, json_path: Path | None = None, modules=MODULES) -> int:
+def main(quick: bool = False, json_path: Path | None = None, modules=None) -> int:
+    modules = modules or (QUICK_MODULES if quick else MODULES)
     metrics: list[Metric] = []
     failed = []
     t0 = time.perf_counter()

@@ -394,23 +394,6 @@ def centre_lobes(log_alpha: np.ndarray, log_rho: np.ndarray, res: int) -> np.nda
     return np.asarray(got, np.float32)[:k]
 
 
-@partial(jax.jit, static_argnames=("w_entry", "sat_tol", "bistatic"))
-def _profile_ssr(sums: jnp.ndarray, alpha: jnp.ndarray, w_entry: float, sat_tol: float, bistatic: bool):
-    a = hbsab.averages(sums)
-    w = jnp.where((a["w"] > w_entry) & (a["sat"] <= sat_tol), a["w"], 0.0)
-    v = a["v"]
-    f = ward_retro(alpha[:, None, None], hbsab.square_to_hemi(a["uv"])[None])      # (K, U, E)
-    if bistatic:
-        f = f * a["q"][None]
-    s1, sv = w.sum(-1), (w * v).sum(-1)
-    sf, sff, sfv = (w * f).sum(-1), (w * f * f).sum(-1), (w * f * v).sum(-1)
-    det = s1 * sff - sf * sf
-    rho = jnp.maximum(jnp.where(det > 1e-12, (s1 * sfv - sf * sv) / jnp.where(det > 1e-12, det, 1.0), 0.0), 0.0)
-    d = (sv - rho * sf) / jnp.maximum(s1, 1e-12)
-    ssr = (w * (v - d[..., None] - rho[..., None] * f) ** 2).sum(-1)
-    return ssr.T, (w > 0).sum(-1)
-
-
 def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_entry: float
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Which of K Ward lobes alpha (K,) explains each buffer (U, E, NCH) best, each lobe with
@@ -418,14 +401,31 @@ def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_en
 
     Returns labels (U,) and confidence (U,): how much worse the second-best lobe fits, in
     units of the best fit's residual variance per entry (a chi-square difference; 0 when
-    the samples cannot tell the lobes apart, inf with one lobe).
+    the samples cannot tell the lobes apart, inf with one lobe). The lobes are taken at the
+    entry centres (``centre_lobes``), so every sum is a (U, E) x (E, K) product: 20x cheaper
+    than at each entry's sample centroid, and the units this labels see lobes' tails, where
+    a lobe varies slowly across an entry.
     """
     u, k = len(sums), len(alpha)
-    a = np.ones(kmeans.KMAX, np.float32)
-    a[:k] = alpha
-    ssr, n = _profile_ssr(jnp.asarray(_padded(sums, _pad(u))), jnp.asarray(a), float(w_entry),
-                          float(fit_cfg.sat_tol), bool(fit_cfg.bistatic))
-    ssr, n = np.asarray(ssr, np.float64)[:u, :k], np.asarray(n)[:u]
+    sums = np.asarray(sums, np.float64)
+    res = int(round(sums.shape[1] ** 0.5))
+    W = sums[..., hbsab.W]
+    inv = np.where(W > 0, 1.0 / np.where(W > 0, W, 1.0), 0.0)
+    v = sums[..., hbsab.WV] * inv
+    sat = sums[..., hbsab.WS] / np.maximum(W + sums[..., hbsab.WS], 1e-30)
+    w = np.where((W > w_entry) & (sat <= fit_cfg.sat_tol), W, 0.0)
+    wq = w * (np.where(W > 0, sums[..., hbsab.WQ] * inv, 1.0) if fit_cfg.bistatic else 1.0)
+    q = np.where(w > 0, wq / np.where(w > 0, w, 1.0), 1.0)
+    f = centre_lobes(np.log(np.asarray(alpha, np.float32)), np.zeros(k, np.float32), res).astype(np.float64).T
+    s1, sv, svv = w.sum(1), (w * v).sum(1), (w * v * v).sum(1)
+    sf, sff, sfv = wq @ f, (wq * q) @ (f * f), (wq * v) @ f                       # (U, K)
+    det = s1[:, None] * sff - sf * sf
+    ok = det > 1e-12 * np.maximum(s1[:, None] * sff, 1e-300)
+    rho = np.maximum(np.where(ok, (s1[:, None] * sfv - sf * sv[:, None]) / np.where(ok, det, 1.0), 0.0), 0.0)
+    d = (sv[:, None] - rho * sf) / np.maximum(s1, 1e-12)[:, None]
+    ssr = np.maximum(svv[:, None] - 2 * d * sv[:, None] - 2 * rho * sfv + d * d * s1[:, None]
+                     + 2 * d * rho * sf + rho * rho * sff, 0.0)
+    n = (w > 0).sum(1)
     best = ssr.min(1)
     chi = (ssr - best[:, None]) / np.maximum(best / np.maximum(n - 2, 1), 1e-30)[:, None]
     conf = np.sort(chi, 1)[:, 1] if k > 1 else np.full(u, np.inf)
