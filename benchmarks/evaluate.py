@@ -13,7 +13,8 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_PRESETS = ("three-materials", "fig7-ball", "diffuse-only", "spot")
+SIM51 = "sim51"   # the paper's §5.1 simulation table (no virtual Kinect session: synthetic HBSABs)
+DEFAULT_PRESETS = (SIM51, "three-materials", "fig7-ball", "diffuse-only", "spot")
 QUICK_PRESETS = ("three-materials",)
 
 # metric -> (comparison, target)
@@ -27,6 +28,8 @@ TARGETS = {
     "rho_s_rel_err_max": ("<=", 0.15),
     "render_psnr_db": (">=", 30.0),
     "sevenscenes_ate_m": ("<=", 0.03),
+    "sim51_alpha_err_max_paper": ("<=", 0.0026),
+    "sim51_alpha_err_max_bistatic": ("<=", 0.001),
 }
 PRESET_TARGETS = {
     "fig7-ball": {"label_accuracy": (">=", 0.80), "alpha_rel_err_max": ("<=", 0.15)},
@@ -88,6 +91,17 @@ def render_figures(asset_dir: Path, groundtruth_dir: Path) -> dict:
     return {**score.figures(), "render_s": time.perf_counter() - t0}
 
 
+def evaluate_sim51(quick: bool) -> dict:
+    """§5.1: Ward alpha 0.05-0.75 through the HBSAB from random bistatic pairs at 40 cm, fitted
+    with the paper's wi = wo assumption and with the bistatic option; the largest relative
+    errors and the table (``sim51_rows``). Quick: 400k pairs per alpha instead of 2M."""
+    from ..core.brdf import sim51
+
+    rows = sim51.run(cfg=sim51.Sim51Config(n_samples=400_000 if quick else 2_000_000))
+    return {"sim51_alpha_err_max_paper": max(r["err_paper"] for r in rows),
+            "sim51_alpha_err_max_bistatic": max(r["err_bistatic"] for r in rows), "sim51_rows": rows}
+
+
 def evaluate_sevenscenes(root: Path, log=print) -> dict:
     from ..appfusion_addon import batch
     from ..core.recording.importer import import_source
@@ -147,7 +161,8 @@ def main(presets: list[str] | None = None, json_path: Path | None = None, quick:
     results, failures = {}, []
     for p in presets:
         try:
-            results[p] = evaluate_preset(p, root, frames, log=log, render=render)
+            results[p] = (evaluate_sim51(quick) if p == SIM51 else
+                          evaluate_preset(p, root, frames, log=log, render=render))
         except Exception as e:  # a crash is a failure, but the other presets still run
             results[p] = {"error": f"{type(e).__name__}: {e}"}
             failures.append(f"{p}: crashed: {type(e).__name__}: {e}")
