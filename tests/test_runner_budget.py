@@ -3,6 +3,7 @@ reported (colours made off the main thread), cancels that do not wait for the se
 bpy-free colour buffers and coverage tracker behind it."""
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -229,3 +230,31 @@ def test_main_thread_stepping_keeps_to_the_budget(empty_scene, runner, tmp_path)
     assert ticks >= 5 and max(live.tick_times_s) < 4 * 0.02 + 0.05
     assert live.session.results["reflectance"].n_frames == 40
     assert live.preview.refresh_times
+
+
+def test_a_stage_counting_its_own_coverage_stops_the_tracker(empty_scene, runner, tmp_path):
+    """Once the stage's own payload carries "coverage", the tracker's registrations stop (they
+    would only be overwritten), and the colours shown are the stage's."""
+    cov = np.arange(N) % 4
+
+    def counting(ctx):
+        yield Progress("reflectance", 0.3, "first", {"samples": 1})
+        time.sleep(0.3)
+        yield Progress("reflectance", 0.6, "counted", {"coverage": cov, "samples": 2})
+        time.sleep(0.3)
+        yield Progress("reflectance", 1.0, "done")
+        return None
+
+    live = runner.attach(empty_scene, _session(tmp_path, FeedSource(SyntheticSource(2), rate=None),
+                                               reflectance=counting))
+    runner.start_stage(empty_scene, "geometry")
+    _ticks(runner, empty_scene)
+    runner.start_stage(empty_scene, "reflectance")
+    # The synthetic session has no registrable frames: a tracker stand-in with nothing to show.
+    live.coverage = SimpleNamespace(stopped=False, version=0, buffer=None)
+    time.sleep(0.15)
+    runner.tick(empty_scene)
+    assert not live.coverage.stopped
+    time.sleep(0.3)
+    runner.tick(empty_scene)
+    assert live.coverage.stopped and empty_scene.appfusion.samples == 2
