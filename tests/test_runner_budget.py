@@ -115,6 +115,17 @@ def _ticks(runner, scene, budget=0.02, limit_s=30.0, nap=0.005):
     return n
 
 
+def _reflectance_after_geometry(runner, scene, tmp_path, reflectance):
+    """A scan whose geometry stage has run to the end, with the stand-in ``reflectance`` started
+    in its worker; returns the LiveScan."""
+    live = runner.attach(scene, _session(tmp_path, FeedSource(SyntheticSource(2), rate=None),
+                                         reflectance=reflectance))
+    runner.start_stage(scene, "geometry")
+    _ticks(runner, scene)
+    runner.start_stage(scene, "reflectance")
+    return live
+
+
 def test_every_stage_runs_in_a_worker_and_long_units_never_hold_a_tick(empty_scene, runner, tmp_path,
                                                                         monkeypatch):
     """Units of 60 ms (three budgets each) in the worker: ticks stay short, the stage finishes,
@@ -166,11 +177,7 @@ def test_reports_between_ticks_are_merged(empty_scene, runner, tmp_path):
         yield Progress("reflectance", 1.0, "done")
         return None
 
-    live = runner.attach(empty_scene, _session(tmp_path, FeedSource(SyntheticSource(2), rate=None),
-                                               reflectance=chatty))
-    runner.start_stage(empty_scene, "geometry")
-    _ticks(runner, empty_scene)
-    runner.start_stage(empty_scene, "reflectance")
+    live = _reflectance_after_geometry(runner, empty_scene, tmp_path, chatty)
     time.sleep(0.25)                        # the first three are queued, the fourth is not
     runner.take_redraw(empty_scene)
     assert runner.tick(empty_scene)
@@ -245,11 +252,7 @@ def test_a_stage_counting_its_own_coverage_stops_the_tracker(empty_scene, runner
         yield Progress("reflectance", 1.0, "done")
         return None
 
-    live = runner.attach(empty_scene, _session(tmp_path, FeedSource(SyntheticSource(2), rate=None),
-                                               reflectance=counting))
-    runner.start_stage(empty_scene, "geometry")
-    _ticks(runner, empty_scene)
-    runner.start_stage(empty_scene, "reflectance")
+    live = _reflectance_after_geometry(runner, empty_scene, tmp_path, counting)
     # The synthetic session has no registrable frames: a tracker stand-in with nothing to show.
     live.coverage = SimpleNamespace(stopped=False, version=0, buffer=None)
     time.sleep(0.15)

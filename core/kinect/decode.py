@@ -78,19 +78,21 @@ def demosaic_grbg(mosaic: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(mosaic), cv2.COLOR_BayerGB2RGB)
 
 
+# (row parity, column parity, channel 0 R / 1 G / 2 B) of the GRBG pattern: row 0 = G R, row 1 = B G.
+GRBG = ((0, 0, 1), (0, 1, 0), (1, 0, 2), (1, 1, 1))
+
+
 def grbg_channels(height: int, width: int) -> np.ndarray:
     """The colour channel (0 R, 1 G, 2 B) each pixel of a GRBG mosaic holds, (H, W) uint8."""
-    ch = np.ones((height, width), np.uint8)
-    ch[0::2, 1::2] = 0
-    ch[1::2, 0::2] = 2
+    ch = np.empty((height, width), np.uint8)
+    for r, c, k in GRBG:
+        ch[r::2, c::2] = k
     return ch
 
 
 def mosaic_grbg(rgb: np.ndarray) -> np.ndarray:
     """Sample an (H, W, 3) RGB image onto a GRBG mosaic, (H, W) same dtype."""
     out = np.empty(rgb.shape[:2], dtype=rgb.dtype)
-    out[0::2, 0::2] = rgb[0::2, 0::2, 1]
-    out[0::2, 1::2] = rgb[0::2, 1::2, 0]
-    out[1::2, 0::2] = rgb[1::2, 0::2, 2]
-    out[1::2, 1::2] = rgb[1::2, 1::2, 1]
+    for r, c, k in GRBG:
+        out[r::2, c::2] = rgb[r::2, c::2, k]
     return out
