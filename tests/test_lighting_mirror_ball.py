@@ -94,3 +94,25 @@ def test_white_calibration_from_the_circles():
     # Looking away from the board: no reference, reported as None.
     away = look_at([0, 0, 0.5], [0, 2.0, 0.6])
     assert reference_white(rgb, away, K_RGB, meta()["markers"]) == (None, 0)
+
+
+def test_white_calibration_leaves_out_a_circle_that_something_hides():
+    from test_geometry_scene import CENTERS_M, K_DEPTH, RADIUS_M, render_depth
+
+    T_board_depth = orbit(8, 0.6, 50)[2]
+    T_board_rgb = T_board_depth @ T_DEPTH_RGB
+    # A green ball 40 % of the way from circle 0 to the camera hides that circle.
+    c0 = np.r_[CENTERS_M[0], 0.0]
+    centre = c0 + 0.4 * (T_board_rgb[:3, 3] - c0)
+    sc = Scene(meshes=[(*sphere_vertices_faces(centre, 2.5 * RADIUS_M), (0.1, 0.6, 0.2))]).build()
+    light = (0.8, 0.6, 0.4)
+    rgb = render_rgb(sc, T_board_depth, light=light).astype(np.float32)
+    depth_m = render_depth(sc, T_board_depth)
+    markers = meta()["markers"]
+    white, n = reference_white(rgb, T_board_rgb, K_RGB, markers, depth_m=depth_m, K_depth=K_DEPTH,
+                               T_rgb_depth=np.linalg.inv(T_DEPTH_RGB))
+    assert n == 3
+    np.testing.assert_allclose(white / white[0], [1, 0.75, 0.5], atol=0.02)
+    # Without the depth test the ball's green is averaged in as "white".
+    white_blind, n_blind = reference_white(rgb, T_board_rgb, K_RGB, markers)
+    assert n_blind == 4 and abs(white_blind[1] / white_blind[0] - 0.75) > 0.05

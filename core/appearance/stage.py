@@ -109,7 +109,8 @@ class _Frames:
                                    K_depth=self.K_depth, T_cam_depth=self.T_rgb_depth, min_cos=self.min_cos)
         codes = rgb8.reshape(-1, 3)[pix[:, 1] * rgb8.shape[1] + pix[:, 0]]
         L = self.lut[codes]
-        white, _ = reference_white(rgb8, T_br, self.K_rgb, self.meta["markers"], lut=self.lut)
+        white, _ = reference_white(rgb8, T_br, self.K_rgb, self.meta["markers"], lut=self.lut, depth_m=depth_m,
+                                   K_depth=self.K_depth, T_rgb_depth=self.T_rgb_depth)
         if white is None:
             return idx[:0], L[:0], L[:0], {"no_reference": len(idx), "saturated": 0}
         # The look-up is monotone, so a sample's brightest channel is that of its largest code.

@@ -146,17 +146,26 @@ def run_environment(ctx: StageContext) -> Generator[Progress, None, EnvironmentR
     T_rgb_depth = np.linalg.inv(T_depth_rgb)
     acc = EnvAccumulator(int(opt("res", 128)))
     n_used, no_white, n_clipped, n_ball = 0, [], 0, 0
-    for fr in src.frames(phase="environment", streams=("rgb",)):
+    K_depth = intrinsics(meta["depth"])
+    depth = None
+    for fr in src.frames(phase="environment", streams=("depth", "rgb")):
+        if fr.stream == "depth":
+            depth = fr
+            continue
         T_bd = pose_at.get(round(fr.t, 6))
         if T_bd is None:
             continue
+        # The depth of the same instant tells which circle samples the ball hides.
+        depth_m = (depth_to_metres(depth.data, meta["depth"]) if depth is not None and abs(depth.t - fr.t) < 1e-6
+                   else None)
         raw = fr.data.ndim == 2
         img = demosaic_grbg(fr.data) if raw else fr.data
         rgb = img.astype(np.float32) / 255.0
         if meta["rgb"].get("transfer") == "srgb":
             rgb = _srgb_to_linear(rgb)
         T_br = T_bd @ T_depth_rgb
-        white, _ = reference_white(rgb, T_br, K_rgb, meta["markers"])
+        white, _ = reference_white(rgb, T_br, K_rgb, meta["markers"], depth_m=depth_m, K_depth=K_depth,
+                                   T_rgb_depth=T_rgb_depth)
         if white is None:
             no_white.append(fr.i)
             continue
