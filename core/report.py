@@ -88,7 +88,7 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
     refl = results.get("reflectance")
     if refl is None:
         return out
-    truth = _nearest_vertex_values(points, obj["vertices"], obj["cluster"])
+    truth = surface_values(points, obj["vertices"], obj["faces"], obj["cluster"], blend=False)
     k_true = int(obj["cluster"].max()) + 1
     mapping, acc = accuracy.best_label_matching(refl.labels, truth, len(refl.alpha), k_true)
     out["label_accuracy"] = acc
@@ -100,7 +100,7 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
     out["alpha_rel_err_max"] = max(rel) if rel else None
     alb = results.get("albedo")
     if alb is not None:
-        rho_d_true = _nearest_vertex_values(points, obj["vertices"], obj["rho_d"])
+        rho_d_true = surface_values(points, obj["vertices"], obj["faces"], obj["rho_d"], blend=True)
         seen = alb.seen_count >= 5
         if seen.any():
             rmse = np.sqrt(((alb.rho_d[seen] - rho_d_true[seen]) ** 2).mean(0))
@@ -162,14 +162,27 @@ def surface_distance_m(vertices: np.ndarray, true_vertices: np.ndarray, true_fac
     return float(d.mean())
 
 
-def _nearest_vertex_values(points: np.ndarray, vertices: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Ground-truth per-vertex values at the estimated points (nearest vertex)."""
+def surface_values(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, values: np.ndarray,
+                   blend: bool) -> np.ndarray:
+    """Ground-truth per-vertex values (V, ...) at the true surface's point nearest each
+    estimated point (N, 3) -> (N, ...), read the way the virtual Kinect renders them:
+    blended over the triangle by barycentric weights (``blend``, albedo), else the
+    triangle's nearest corner (cluster labels never blend). A nearest-vertex look-up
+    would put a step where the renderer draws a ramp one triangle wide.
+    """
     import open3d as o3d
 
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.asarray(vertices, np.float32)))
-    nns.knn_index()
-    idx, _ = nns.knn_search(o3d.core.Tensor(np.asarray(points, np.float32)), 1)
-    return np.asarray(values)[idx.numpy()[:, 0]]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    near = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
+    corners = np.asarray(faces, np.int64)[near["primitive_ids"].numpy().astype(np.int64)]
+    uv = near["primitive_uvs"].numpy().astype(np.float64)
+    w = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)      # (N, 3)
+    values = np.asarray(values)
+    if not blend:
+        return values[corners[np.arange(len(corners)), np.argmax(w, 1)]]
+    return np.einsum("nk,nk...->n...", w, values[corners].astype(np.float64))
 
 
 def accuracy_table(report: dict) -> str:

@@ -45,3 +45,15 @@ def test_board_frame_error_is_the_rigid_move_between_the_paths():
     fig = report.accuracy_figures({"geometry": geo}, gt, {})
     assert abs(fig["board_frame_err_deg"] - 1.0) < 1e-6
     assert abs(fig["board_frame_err_m"] - np.linalg.norm(np.linalg.inv(M)[:3, 3])) < 1e-9
+
+
+def test_truth_at_the_points_is_read_as_the_simulator_renders_it():
+    # Two triangles of a unit square; albedo 0 at x = 0 and 1 at x = 1 (a ramp, as rendered).
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float64)
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    rho = np.array([[0.0], [1.0], [1.0], [0.0]])
+    label = np.array([0, 1, 1, 0])
+    pts = np.array([[0.3, 0.1, 0.02], [0.7, 0.9, -0.01], [0.45, 0.5, 0.0]])
+    np.testing.assert_allclose(report.surface_values(pts, V, F, rho, blend=True)[:, 0], [0.3, 0.7, 0.45], atol=1e-6)
+    # Labels come from the nearest corner of the triangle under the point, never blended.
+    np.testing.assert_array_equal(report.surface_values(pts, V, F, label, blend=False), [0, 1, 0])
