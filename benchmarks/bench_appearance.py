@@ -177,7 +177,7 @@ def main() -> None:
     ap.add_argument("--sim", action="store_true")
     ap.add_argument("--sim-frames", type=int, default=120)
     ap.add_argument("--integrators", default="fast,haar,exact")
-    ap.add_argument("--refine", type=int, default=0)
+    ap.add_argument("--refine", type=int, default=1)
     ap.add_argument("--percentile", type=float, default=0.1)
     args = ap.parse_args()
     bench_frame(args.points, args.reps)

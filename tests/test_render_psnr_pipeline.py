@@ -22,7 +22,7 @@ from appfusion.appfusion_addon.writers import novel_views as nv  # noqa: E402
 # Measured 2026-12-15 at 8bb50b9 (22.52 / 25.64 / 20.04 dB): 120 frames, 20k points, 256^2 maps, 128^2 px at
 # 32 spp. (24.91 / 25.99 / 19.93 before session 3's environment and label changes; the full sessions stayed
 # at 29.9-32.2 dB, docs/accuracy.md.)
-PINNED_VIEWS_DB = (22.5, 25.6, 20.0)
+PINNED_VIEWS_DB = (22.5, 26.3, 20.1)
 MARGIN_DB = 2.0
 
 

@@ -3,11 +3,14 @@
 Pass 1 registers every calibrated RGB pixel of the "albedo" phase to its sample point
 and feeds L / D into the point's histograms (:mod:`.rho_d`); rho_d is their 10th
 percentile. Pass 2 goes over the frames again with rho_d fixed and accumulates the
-least-squares sums of eq. 8 per cluster (:mod:`.rho_s`). Option ``refine`` (default 0)
+least-squares sums of eq. 8 per cluster (:mod:`.rho_s`). Option ``refine`` (default 1)
 adds that many alternations: rho_d again from (L - S rho_s) / D, then rho_s again. With
 the highlights taken out, those rho_d passes read the ``refine_percentile`` (default 0.5):
 a low percentile guards against highlights, and once they are gone it only reads the
-noise's low tail (biased low, the more so the fewer frames saw the point).
+noise's low tail (biased low, the more so the fewer frames saw the point). One
+alternation is the default because it measured better on every virtual-Kinect scene
+(docs/appearance.md): rho_d RMSE 0.049 -> 0.030 (three materials), 0.060 -> 0.025 (Fig. 7
+ball), 0.075 -> 0.058 (Spot); a second one changes rho_d by < 0.001.
 
 Per frame in pass 2 at most ``rho_s_samples`` (default 4096) visible points, drawn at
 random with the frame index as seed, are evaluated, so the integrator's cost per frame
@@ -138,7 +141,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
         return None
     opt = lambda k, d: ctx.settings.option(STAGE, k, d)  # noqa: E731
     budget = int(opt("rho_s_samples", 4096))
-    refine = int(opt("refine", 0))
+    refine = int(opt("refine", 1))
     q = float(opt("percentile", 0.1))
     q_refine = float(opt("refine_percentile", 0.5))
     for name, v in (("percentile", q), ("refine_percentile", q_refine)):
