@@ -126,3 +126,26 @@ def test_box_mask_crop_and_overflow():
     inside = np.array([[0, 0, 0.05]] * 90)
     outside = np.array([[0.14, 0, 0.05]] * 10)
     assert box_overflow(np.concatenate([inside, outside]), [0.25, 0.25, 0.35], 0.003) == pytest.approx(0.1)
+
+
+def test_a_blob_on_something_in_front_of_a_circle_is_not_an_anchor():
+    # A mirror ball mirrors a lamp as a bright round blob; where it lies over a circle the ball
+    # hides, matching it to that circle would turn the pose about the ball's axis.
+    from appfusion.core.geometry.tracking import MarkerView
+    from test_geometry_scene import CENTERS_M, RADIUS_M, render_depth, sphere_vertices_faces
+
+    T_board_depth = orbit(8, 0.6, 50)[2]
+    T_board_rgb = T_board_depth @ T_DEPTH_RGB
+    c0 = np.r_[CENTERS_M[0], 0.0]
+    ball = c0 + 0.4 * (T_board_rgb[:3, 3] - c0)
+    depth_m = render_depth(Scene(meshes=[(*sphere_vertices_faces(ball, 2.5 * RADIUS_M), (1, 1, 1))]).build(),
+                           T_board_depth)
+    X = np.c_[np.asarray(CENTERS_M), np.zeros(4), np.ones(4)]
+    P = (np.linalg.inv(T_board_rgb) @ X.T).T
+    px = P[:, :2] / P[:, 2:3] * [K_RGB[0, 0], K_RGB[1, 1]] + K_RGB[:2, 2]   # circle 0's is on the ball
+    view = MarkerView(px, None, K_RGB, T_DEPTH_RGB)
+    markers = meta()["markers"]
+    assert sorted(view.anchors(markers, np.eye(4), T_board_depth).label) == [0, 1, 2, 3]
+    kept = view.anchors(markers, np.eye(4), T_board_depth, depth_m, K_DEPTH)
+    assert sorted(kept.label) == [1, 2, 3]
+    np.testing.assert_allclose(kept.point_world[:, :2], np.asarray(CENTERS_M)[kept.label], atol=1e-9)

@@ -97,21 +97,66 @@ class MarkerView:
             return None
         return bp.T_board_cam @ np.linalg.inv(self.T_depth_img)
 
-    def anchors(self, markers_meta: dict, T_board_W: np.ndarray, T_world_depth: np.ndarray) -> RayAnchors | None:
-        """The circles matched to the board as the pose T_world_depth predicts them, as rays."""
-        T_board_img = T_board_W @ T_world_depth @ self.T_depth_img
-        labels, px = match_circles(self.centers_px, self.K_img, T_board_img, markers_meta, self.areas_px)
-        if len(labels) == 0:
-            return None
+    def anchors(self, markers_meta: dict, T_board_W: np.ndarray, T_world_depth: np.ndarray,
+                depth_m: np.ndarray | None = None, K_depth: np.ndarray | None = None,
+                tol_m: float = 0.02) -> RayAnchors | None:
+        """The circles matched to the board as the pose T_world_depth predicts them, as rays.
+
+        With the frame's depth (depth_m (H, W) metres, K_depth (3, 3)), a detection that
+        something stands in front of is dropped: around where its ray meets the predicted
+        board plane, the depth map must not read more than ``tol_m`` nearer. A lamp mirrored on the
+        ball is a bright round blob too, and matched to a circle hidden behind the ball it
+        would pull the pose around the ball's axis, which depth alone cannot hold.
+        """
+        T_board_depth = T_board_W @ T_world_depth
+        labels, px = match_circles(self.centers_px, self.K_img, T_board_depth @ self.T_depth_img,
+                                   markers_meta, self.areas_px)
         d_img = np.stack([(px[:, 0] - self.K_img[0, 2]) / self.K_img[0, 0],
                           (px[:, 1] - self.K_img[1, 2]) / self.K_img[1, 1], np.ones(len(px))], 1)
         d = d_img @ self.T_depth_img[:3, :3].T
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        if depth_m is not None and len(labels):
+            keep = _nothing_in_front(self.T_depth_img[:3, 3], d, T_board_depth, depth_m, K_depth,
+                                     float(markers_meta["radius_m"]), tol_m)
+            labels, d = labels[keep], d[keep]
+        if len(labels) == 0:
+            return None
         layout = np.asarray(markers_meta["centers_m"], np.float64)[labels]
         X_board = np.concatenate([layout, np.zeros((len(labels), 1))], 1)
         T_W_board = np.linalg.inv(T_board_W)
         return RayAnchors(np.repeat(self.T_depth_img[None, :3, 3], len(labels), 0), d,
                           X_board @ T_W_board[:3, :3].T + T_W_board[:3, 3], labels)
+
+
+def _nothing_in_front(origin_d: np.ndarray, dirs_d: np.ndarray, T_board_depth: np.ndarray, depth_m: np.ndarray,
+                      K_depth: np.ndarray, radius_m: float, tol_m: float) -> np.ndarray:
+    """(A,) bool: rays (origin (3,), unit dirs (A, 3), depth-camera coordinates) whose circle of
+    ``radius_m`` on the board plane z = 0 (T_board_depth (4, 4)) the depth map does not see
+    anywhere more than tol_m nearer than the plane. The whole disc's window is read because a blob near the
+    ball's silhouette has its centre's ray just clear of the ball. Rays that miss the plane or
+    land outside the depth map are kept: they cannot be judged."""
+    R, t = T_board_depth[:3, :3], T_board_depth[:3, 3]
+    o_b, d_b = R @ origin_d + t, dirs_d @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = -o_b[2] / d_b[:, 2]
+    X = origin_d + np.where(s > 0, s, 0.0)[:, None] * dirs_d          # on the plane, depth camera
+    h, w = depth_m.shape
+    keep = np.ones(len(X), bool)
+    for k, (x, y, z) in enumerate(X):
+        if not (s[k] > 0 and z > 1e-6):
+            continue
+        u, v = K_depth[0, 0] * x / z + K_depth[0, 2], K_depth[1, 1] * y / z + K_depth[1, 2]
+        r = max(2, int(np.ceil(radius_m * K_depth[0, 0] / z)))
+        u0, u1, v0, v1 = max(int(u) - r, 0), min(int(u) + r + 1, w), max(int(v) - r, 0), min(int(v) + r + 1, h)
+        vv, uu = np.mgrid[v0:v1, u0:u1]
+        # The plane's own depth at each pixel of the window: the board is seen tilted.
+        along = (R[2, 0] * (uu - K_depth[0, 2]) / K_depth[0, 0] + R[2, 1] * (vv - K_depth[1, 2]) / K_depth[1, 1]
+                 + R[2, 2])
+        with np.errstate(divide="ignore"):
+            z_plane = np.where(np.abs(along) > 1e-9, -t[2] / along, np.inf)
+        win = depth_m[v0:v1, u0:u1]
+        keep[k] = not np.any((win > 0) & (win < z_plane - tol_m))
+    return keep
 
 
 def _points_cam(depth_m: np.ndarray, K: np.ndarray, step: int = 4) -> np.ndarray:
@@ -207,14 +252,14 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
             anchors, guess = None, None
             if view is not None and T_board_W is not None:
                 T_pred = kf.predicted_pose()
-                anchors = view.anchors(meta["markers"], T_board_W, T_pred)
+                anchors = view.anchors(meta["markers"], T_board_W, T_pred, depth_m, K)
                 if (anchors is None or len(anchors) < 2) and len(view.centers_px) >= 3:
                     # The circles are not where the motion so far puts them (a fast turn that
                     # depth alone would miss on a ball): start from the board they show.
                     T_seen = view.board(depth_m, meta, T_board_W @ T_pred, where, predicted=False)
                     if T_seen is not None:
                         guess = np.linalg.inv(T_board_W) @ T_seen
-                        anchors = view.anchors(meta["markers"], T_board_W, guess)
+                        anchors = view.anchors(meta["markers"], T_board_W, guess, depth_m, K)
             res = kf.track(depth_m, guess, anchors=anchors)
             if res.ok and T_board_W is not None and 0 < len(board_Ts) < params.board_frames and view is not None:
                 T_bd = view.board(depth_m, meta, T_board_W @ res.T_world_cam, where)
