@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from appfusion.core.appearance.rho_d import N_BINS, RhoDHistogram, ratio_bin
-from appfusion.core.appearance.rho_s import RhoSSums
+from appfusion.core.appearance.rho_s import RhoSSums, biweight
 
 
 def test_percentile_of_known_samples():
@@ -57,3 +57,21 @@ def test_rho_s_recovers_known_value_residual_and_clamps():
     assert np.allclose(rms[:2], 0.01, rtol=0.1)
     assert np.all(rho[2] == 0) and clamped.tolist() == [0, 0, 3]
     assert s.count.tolist()[2] == 2
+
+
+def test_biweight_keeps_rho_s_off_the_highlights_the_model_cannot_explain():
+    rng = np.random.default_rng(0)
+    m = 4000
+    S = rng.uniform(0.05, 0.3, (m, 3))
+    base = 0.5 * rng.uniform(0.2, 0.4, (m, 3))          # rho_d D
+    y = 0.15 * S * (1 + 0.05 * rng.standard_normal((m, 3)))
+    sharp = rng.random(m) < 0.05                        # points of a sharper material, mislabelled
+    y[sharp] += rng.uniform(1.0, 3.0, (sharp.sum(), 1))
+    plain = RhoSSums.empty(1)
+    plain.add(np.zeros(m, int), S, y)
+    assert plain.solve()[0][0, 0] > 0.3                 # pulled far up by 5 % of the samples
+    w = biweight(y - 0.2 * S, base + 0.2 * S, 1.0)      # residuals against a first, rough estimate
+    assert np.all(w[sharp] == 0) and np.median(w[~sharp]) > 0.9
+    robust = RhoSSums.empty(1)
+    robust.add(np.zeros(m, int), S, y, w)
+    np.testing.assert_allclose(robust.solve()[0][0], 0.15, rtol=0.02)

@@ -29,10 +29,12 @@ class RhoSSums:
         z = np.zeros((k, 3))
         return cls(z.copy(), z.copy(), z.copy(), np.zeros(k, np.int64))
 
-    def add(self, cluster: np.ndarray, S: np.ndarray, y: np.ndarray) -> None:
-        """cluster (M,) int, S (M, 3) specular integrals, y (M, 3) = L - D rho_d."""
+    def add(self, cluster: np.ndarray, S: np.ndarray, y: np.ndarray, w: np.ndarray | None = None) -> None:
+        """cluster (M,) int, S (M, 3) specular integrals, y (M, 3) = L - D rho_d, w (M, 3)
+        optional sample weights in [0, 1] (:func:`biweight`)."""
         k = self.count.shape[0]
-        for name, v in (("sy", S * y), ("ss", S * S), ("yy", y * y)):
+        wS = S if w is None else w * S
+        for name, v in (("sy", wS * y), ("ss", wS * S), ("yy", y * y if w is None else w * y * y)):
             acc = getattr(self, name)
             for c in range(3):
                 acc[:, c] += np.bincount(cluster, v[:, c], minlength=k)
@@ -47,3 +49,15 @@ class RhoSSums:
         sq = np.maximum(self.yy - 2 * rho * self.sy + rho * rho * self.ss, 0.0).sum(1)
         rms = np.sqrt(sq / np.maximum(3 * self.count, 1))
         return rho.astype(np.float32), rms.astype(np.float32), clamped.sum(1).astype(np.int32)
+
+
+def biweight(residual: np.ndarray, predicted: np.ndarray, k: float) -> np.ndarray:
+    """Tukey's biweight of each sample's residual relative to its predicted radiance,
+    (M, 3) each -> (M, 3) in [0, 1]: 0 where |residual| >= k * predicted.
+
+    Samples the model cannot explain, chiefly the sharp highlights of points labelled
+    into a broad-lobe cluster, then stop pulling that cluster's rho_s up; the noise of
+    the rest is roughly proportional to the signal, hence the relative scale.
+    """
+    u = residual / np.maximum(k * predicted, 1e-12)
+    return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)

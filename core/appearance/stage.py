@@ -12,12 +12,18 @@ alternation is the default because it measured better on every virtual-Kinect sc
 (docs/appearance.md): rho_d RMSE 0.049 -> 0.030 (three materials), 0.060 -> 0.025 (Fig. 7
 ball), 0.075 -> 0.058 (Spot); a second one changes rho_d by < 0.001.
 
+A rho_s pass after the first weighs each sample by Tukey's biweight of its residual
+against the previous pass's model, relative to the predicted radiance (``robust_k``,
+default 1.0: a sample off by the whole prediction counts 0; 0 turns it off). Sharp
+highlights of points labelled into a broad-lobe cluster otherwise pull that cluster's
+rho_s up: the worst cluster's error 49 % -> 33 % (three materials), 23 % -> 21 % (Spot).
+
 Per frame in pass 2 at most ``rho_s_samples`` (default 4096) visible points, drawn at
 random with the frame index as seed, are evaluated, so the integrator's cost per frame
 is fixed; eq. 8's sums stay unbiased. D is evaluated once per point.
 
 Options (``Settings.options["albedo"]``): rho_s_samples, refine, percentile (default
-0.1, the paper's), refine_percentile, min_cos (grazing samples rejected, default 0.3), checkpoint_every
+0.1, the paper's), refine_percentile, robust_k, min_cos (grazing samples rejected, default 0.3), checkpoint_every
 (frames, default 20).
 """
 from __future__ import annotations
@@ -35,7 +41,7 @@ from ..lighting.white_calib import SATURATED, reference_white
 from ..session import Progress, StageContext
 from ..shading.integrator import make_integrator
 from .rho_d import RhoDHistogram
-from .rho_s import RhoSSums
+from .rho_s import RhoSSums, biweight
 
 STAGE = "albedo"
 # The live preview (a percentile over the whole histogram: ~0.1 s at 100k points) is spaced to
@@ -144,6 +150,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     refine = int(opt("refine", 1))
     q = float(opt("percentile", 0.1))
     q_refine = float(opt("refine_percentile", 0.5))
+    robust_k = float(opt("robust_k", 1.0))
     for name, v in (("percentile", q), ("refine_percentile", q_refine)):
         if not 0.0 < v < 1.0:
             raise ValueError(f"albedo option {name}={v}: must be between 0 and 1")
@@ -204,7 +211,13 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                     keep = keep[np.random.default_rng(int(rgb_fr.i)).permutation(len(keep))[:budget]]
                     i = idx[keep]
                     S = _specular(integ, frames.N[i], wo[keep], labels[i], budget)
-                    sums.add(labels[i], S, L[keep] - D[i] * rho_d[i])
+                    y = L[keep] - D[i] * rho_d[i]
+                    w = None
+                    if robust_k > 0 and state["pass"] > 1:
+                        # A rho_s from the pass before says which samples the model cannot explain.
+                        prev = rho_s[labels[i]] * S
+                        w = biweight(y - prev, D[i] * rho_d[i] + prev, robust_k)
+                    sums.add(labels[i], S, y, w)
             state["next_frame"] = int(rgb_fr.i) + 1
             state["done_in_pass"] += 1
             frac = (state["pass"] + state["done_in_pass"] / max(n_total, 1)) / len(passes)
