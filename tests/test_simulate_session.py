@@ -123,3 +123,20 @@ def test_other_presets_render(preset, meshes_dir):
     assert len(gt["materials"]) == int(gt["object"]["cluster"].max()) + 1
     f = next(vk.frames(phase="albedo", streams=("rgb",)))
     assert f.data.shape == (480, 640) and f.data.dtype == np.uint8 and f.data.std() > 1
+
+
+def test_the_full_session_samples_the_mirror_ball_sweep_finer_than_it_counts():
+    from collections import Counter
+
+    full = Counter(s.phase for s in VirtualKinect("three-materials", seed=0).shots)
+    assert full == {"environment": 240, "geometry": 80, "reflectance": 60, "albedo": 60}
+    # A 120-frame budget is shared as if the ball's sweep were 40 shots, and its 10 shots are
+    # the first quarter of that 40-shot sweep: reduced sessions keep their make-up.
+    small = VirtualKinect("three-materials", seed=0, frames=120)
+    assert Counter(s.phase for s in small.shots) == {"environment": 10, "geometry": 20, "reflectance": 15,
+                                                     "albedo": 15}
+    ball = np.stack([s.T_board_depth[:3, 3] for s in small.shots if s.phase == "environment"])
+    ball_full = np.stack([s.T_board_depth[:3, 3] for s in VirtualKinect("three-materials", seed=0).shots
+                          if s.phase == "environment"])
+    # Shot k of 40 sits half a 240-shot step from shot 6k + 3 of the full sweep (a few mm).
+    np.testing.assert_allclose(ball, ball_full[6 * np.arange(10) + 3], atol=0.01)

@@ -17,12 +17,24 @@ MESH_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "meshes"
 
 @dataclass
 class PhasePlan:
-    """One capture phase: its streams per shot, default shot count and orbit."""
+    """One capture phase: its streams per shot, default shot count and orbit.
+
+    budget_shots: what the phase counts for when a session is scaled to a frame budget,
+    and how finely the sweep that a shorter phase is the first part of is sampled
+    (default ``shots``). The mirror ball's full sweep is sampled finer than it counts, so
+    reduced sessions keep their old make-up while the full one gets the samples the
+    environment map needs.
+    """
 
     name: str
     streams: tuple[str, ...]
     shots: int
     orbit: Orbit
+    budget_shots: int | None = None
+
+    @property
+    def weight(self) -> int:
+        return self.shots if self.budget_shots is None else self.budget_shots
 
 
 @dataclass
@@ -101,7 +113,10 @@ def bunny(mesh_dir: Path) -> ObjectModel:
 def _scan_phases(target_z: float) -> list[PhasePlan]:
     t = (0.0, 0.0, target_z)
     return [
-        PhasePlan("environment", ("depth", "rgb"), 40, Orbit((0.0, 0.0, 0.05), (0.40, 0.70), (20.0, 70.0), 1.0)),
+        # 240 of the sweep's 360 sensor frames: the map's error goes as 1 / sqrt(ball pixels per
+        # texel) (three-materials: 40 frames 19.5 %, 160 11.2 %, 240 9.6 %, target 10 %).
+        PhasePlan("environment", ("depth", "rgb"), 240, Orbit((0.0, 0.0, 0.05), (0.40, 0.70), (20.0, 70.0), 1.0),
+                  budget_shots=40),
         # Depth and IR stream together (paper §8), so the circles stay in view while fusing.
         PhasePlan("geometry", ("depth", "ir"), 80, Orbit(t, (0.50, 0.90), (20.0, 70.0), 1.2)),
         PhasePlan("reflectance", ("depth", "ir"), 60, Orbit(t, (0.40, 0.75), (15.0, 75.0), 1.5)),

@@ -49,8 +49,9 @@ def _scaled(n: int, factor: float) -> int:
 class VirtualKinect:
     """A simulated Kinect v1 session of a preset (a FrameSource).
 
-    frames: about how many frames in all (every phase scaled alike); None for the
-    preset's default (about 400 for the scan presets). Fewer frames make a shorter
+    frames: about how many frames in all (every phase scaled alike by its
+    ``PhasePlan.weight``); None for the preset's full session (880 frames for the scan
+    presets, 480 of them the mirror ball's sweep sampled finely). Fewer frames make a shorter
     scan, each phase the first part of its full sweep, not a sparser one: the tracker
     sees the same motion between frames as in the full session.
     """
@@ -101,16 +102,16 @@ class VirtualKinect:
         self._renderers = {}
         object_scene = Scene(self.board, obj=self.object)
         ball_scene = Scene(self.board, ball=self.ball)
-        default_total = sum(p.shots * len(p.streams) for p in pr.phases)
-        factor = 1.0 if frames is None else frames / default_total
+        budget_total = sum(p.weight * len(p.streams) for p in pr.phases)
+        factor = None if frames is None else frames / budget_total
         self.shots, t0 = [], 0.0
         start = None
         for k, plan in enumerate(pr.phases):
-            n = _scaled(plan.shots, factor)
+            n = plan.shots if factor is None else _scaled(plan.weight, factor)
             # The object phases are one continuous hand-held sweep; the mirror ball is its own.
             follow = start if plan.name != "environment" else None
             # A shorter phase is the first part of the full sweep; a longer one samples it finer.
-            m = max(n, plan.shots)
+            m = max(n, plan.shots if factor is None else plan.weight)
             poses = plan.orbit.poses(m, np.random.default_rng([self.seed, 3, k]), follow)[:n]
             if plan.name != "environment":
                 start = plan.orbit.end_state(poses)
