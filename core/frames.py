@@ -42,16 +42,17 @@ class FrameSource(Protocol):
         ...
 
 
-def paired_depth_ir(frames: Iterator[Frame]) -> Iterator[tuple[Frame, Frame]]:
-    """Pair depth and IR frames that share a timestamp (they are taken together).
+def paired_with_depth(frames: Iterator[Frame], image: str = "ir") -> Iterator[tuple[Frame, Frame]]:
+    """Pair each depth frame with the ``image`` frame ("ir" or "rgb") that shares its
+    timestamp (they are taken together), as (depth, image).
 
-    Unpaired frames are skipped: the IR stage needs both.
+    Unpaired frames are skipped: the stages that read pairs need both.
     """
     pending: dict[str, Frame] = {}
     for fr in frames:
-        if fr.stream not in ("depth", "ir"):
+        if fr.stream not in ("depth", image):
             continue
-        other = "ir" if fr.stream == "depth" else "depth"
+        other = image if fr.stream == "depth" else "depth"
         mate = pending.get(other)
         if mate is not None and abs(mate.t - fr.t) < 1e-6:
             pending.clear()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from appfusion.appfusion_addon.playback import FeedSource
-from appfusion.core.frames import paired_depth_ir
+from appfusion.core.frames import paired_with_depth
 from test_interactive_support import SyntheticSource
 
 
@@ -35,7 +35,7 @@ def test_lagging_consumer_loses_whole_pairs_and_they_are_counted():
     feed = FeedSource(SyntheticSource(60, fps=60.0), rate=1.0, capacity=4)
     feed.start_phase("reflectance")
     pairs = 0
-    for d, ir in paired_depth_ir(feed.frames("reflectance", ("depth", "ir"))):
+    for d, ir in paired_with_depth(feed.frames("reflectance", ("depth", "ir"))):
         assert d.t == ir.t
         pairs += 1
         time.sleep(0.05)                    # 20 pairs/s for a 60 pairs/s stream

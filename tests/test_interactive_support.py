@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from appfusion.core.frames import Frame, paired_depth_ir
+from appfusion.core.frames import Frame, paired_with_depth
 from appfusion.core.geometry.stage import GeometryResult
 from appfusion.core.session import Progress
 
@@ -82,7 +82,7 @@ def fusing_stage(stage: str = "reflectance", unit_s: float = 0.005, k: int = 3, 
         start = int(ck.get("next_frame", 0))
         done = int(ck.get("n_frames", 0))
         labels = np.asarray(ck.get("labels", np.zeros(n, np.int32)), np.int32)
-        for a, b in paired_depth_ir(ctx.source.frames(stage, streams, start)):
+        for a, b in paired_with_depth(ctx.source.frames(stage, streams, start)):
             t_end = time.perf_counter() + unit_s
             while time.perf_counter() < t_end:
                 pass

@@ -116,9 +116,9 @@ def test_disconnect_mid_stream_leaves_valid_recording(tmp_path):
         else:
             assert fr.extra["damaged"] and fr.extra["dropped_packets"] > 0   # the half frame in flight
     assert n_checked == 40
-    # depth and IR of a slot share t, as paired_depth_ir needs
-    from appfusion.core.frames import paired_depth_ir
-    assert len(list(paired_depth_ir(iter(rec.frames())))) >= 19
+    # depth and IR of a slot share t, as paired_with_depth needs
+    from appfusion.core.frames import paired_with_depth
+    assert len(list(paired_with_depth(iter(rec.frames())))) >= 19
 
 
 def test_stall_loses_only_the_frames_sent_meanwhile():

@@ -10,7 +10,7 @@ import pytest
 
 from appfusion.appfusion_addon import colors
 from appfusion.appfusion_addon.playback import FeedSource, StreamCancelled
-from appfusion.core.frames import paired_depth_ir
+from appfusion.core.frames import paired_with_depth
 from appfusion.core.session import Progress, Session, StageOrderError
 from test_interactive_support import N, SyntheticSource, fusing_stage, geometry_stage
 
@@ -85,7 +85,7 @@ def test_cancelled_stream_raises_in_a_waiting_consumer():
 def test_stream_fps_is_the_delivery_rate():
     feed = FeedSource(SyntheticSource(16, fps=20.0), rate=1.0)
     feed.start_phase("reflectance")
-    assert sum(1 for _ in paired_depth_ir(feed.frames("reflectance", ("depth", "ir")))) == 16
+    assert sum(1 for _ in paired_with_depth(feed.frames("reflectance", ("depth", "ir")))) == 16
     assert feed.stats.delivered_depth == 16 and 15.0 < feed.stats.stream_fps() < 22.0
 
 

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from appfusion.core.frames import Frame, paired_depth_ir
+from appfusion.core.frames import Frame, paired_with_depth
 import appfusion.core.session as session_mod
 from appfusion.core.session import (Progress, Session, Settings, StageContext, StageOrderError,
                                     load_arrays)
@@ -124,7 +124,7 @@ def test_paired_depth_ir_pairs_by_time():
     fr = [Frame(0, 0.0, "reflectance", "depth", None), Frame(1, 0.0, "reflectance", "ir", None),
           Frame(2, 0.1, "reflectance", "depth", None), Frame(3, 0.2, "reflectance", "depth", None),
           Frame(4, 0.2, "reflectance", "ir", None)]
-    pairs = [(a.i, b.i) for a, b in paired_depth_ir(iter(fr))]
+    pairs = [(a.i, b.i) for a, b in paired_with_depth(iter(fr))]
     assert pairs == [(0, 1), (3, 4)]
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from appfusion.core.calib.depth import depth_to_metres
-from appfusion.core.frames import FrameSource, paired_depth_ir
+from appfusion.core.frames import FrameSource, paired_with_depth
 from appfusion.core.kinect.decode import bayer_from_bytes, unpack_depth11, unpack_ir10
 from appfusion.core.recording.reader import RecordingSource
 from appfusion.core.recording.validate import validate_recording
@@ -41,7 +41,7 @@ def test_phases_streams_and_timing(vk):
     assert ts == sorted(ts)
     # timestamps sit on the 30 fps clock
     assert np.allclose(np.asarray(ts) * 30, np.rint(np.asarray(ts) * 30), atol=1e-6)
-    pairs = list(paired_depth_ir(vk.frames(phase="reflectance")))
+    pairs = list(paired_with_depth(vk.frames(phase="reflectance")))
     assert pairs and all(d.t == i.t for d, i in pairs)
     for T in (vk.pose(i) for i in range(len(vk))):
         d = np.linalg.norm(T[:3, 3] - [0, 0, 0.06])

@@ -35,6 +35,7 @@ from typing import Generator
 import numpy as np
 
 from ..calib.depth import depth_to_metres, intrinsics
+from ..frames import paired_with_depth
 from ..geometry.registration import project_visible
 from ..kinect.decode import demosaic_grbg
 from ..lighting.white_calib import SATURATED, reference_white
@@ -61,17 +62,6 @@ class AlbedoResult:
     n_saturated: int = 0       # samples dropped as saturated
     n_no_reference: int = 0    # samples dropped, frame without marker reference
     n_frames: int = 0
-
-
-def _pairs(ctx: StageContext, start: int):
-    """(depth frame, rgb frame) taken together in the albedo phase, from frame index ``start``."""
-    depth = None
-    for fr in ctx.source.frames(STAGE, ("depth", "rgb"), start):
-        if fr.stream == "depth":
-            depth = fr
-        elif depth is not None and abs(depth.t - fr.t) < 1e-6:
-            yield depth, fr
-            depth = None
 
 
 def linear_lut(meta: dict) -> np.ndarray:
@@ -193,7 +183,8 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                 hist = RhoDHistogram.empty(n_pts)
             else:
                 sums = RhoSSums.empty(len(alpha))
-        for depth_fr, rgb_fr in _pairs(ctx, state["next_frame"]):
+        for depth_fr, rgb_fr in paired_with_depth(ctx.source.frames(STAGE, ("depth", "rgb"), state["next_frame"]),
+                                                  "rgb"):
             got = frames.samples(depth_fr, rgb_fr)
             if got is not None:
                 idx, L, wo, counts = got

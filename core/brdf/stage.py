@@ -27,7 +27,7 @@ import numpy as np
 
 from ..calib.depth import depth_to_metres, intrinsics
 from ..calib.ir_noise import background_from_unlit
-from ..frames import paired_depth_ir
+from ..frames import paired_with_depth
 from ..geometry.registration import project_visible
 from ..session import Progress, StageContext
 from . import brdf_cut, hbsab
@@ -182,7 +182,7 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                              "refreshed_t": refreshed_t, "coverage": coverage.copy()})
 
     try:
-        for depth_fr, ir_fr in paired_depth_ir(ctx.source.frames(STAGE, ("depth", "ir"), start=start)):
+        for depth_fr, ir_fr in paired_with_depth(ctx.source.frames(STAGE, ("depth", "ir"), start=start)):
             next_frame = max(depth_fr.i, ir_fr.i) + 1
             k = pose_of.get(int(depth_fr.i))
             if expected is None:

@@ -12,7 +12,7 @@ from typing import Generator
 
 import numpy as np
 
-from ..frames import paired_depth_ir
+from ..frames import paired_with_depth
 from ..session import Progress, StageContext
 from .depth import depth_to_metres, intrinsics
 from .ir_noise import background_level
@@ -58,7 +58,7 @@ def run_calibrate(ctx: StageContext) -> Generator[Progress, None, IrCalibrationR
     yield Progress(STAGE, 0.1, f"IR background {bg:.2f} counts (sigma {sigma:.2f}) from {len(dark)} dark frames")
 
     views = []
-    for depth_fr, ir_fr in paired_depth_ir(ctx.source.frames(PHASE, ("depth", "ir"))):
+    for depth_fr, ir_fr in paired_with_depth(ctx.source.frames(PHASE, ("depth", "ir"))):
         if ir_fr.extra.get("emitter", "on") == "off":
             continue
         depth_m = depth_to_metres(depth_fr.data, meta["depth"])

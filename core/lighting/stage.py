@@ -23,6 +23,7 @@ import numpy as np
 
 from ..calib.depth import depth_to_metres, intrinsics
 from ..exr import read_exr, write_exr
+from ..frames import paired_with_depth
 from ..geometry.fusion import ANCHORED_TRACKING, FusionParams
 from ..geometry.markers import box_mask, crop_mesh
 from ..geometry.sphere_fit import SphereFitError, fit_sphere
@@ -147,17 +148,13 @@ def run_environment(ctx: StageContext) -> Generator[Progress, None, EnvironmentR
     acc = EnvAccumulator(int(opt("res", 128)))
     n_used, no_white, n_clipped, n_ball = 0, [], 0, 0
     K_depth = intrinsics(meta["depth"])
-    depth = None
-    for fr in src.frames(phase="environment", streams=("depth", "rgb")):
-        if fr.stream == "depth":
-            depth = fr
-            continue
+    # An RGB frame is used only with the depth frame of its instant: that frame gives its pose
+    # and tells which circle samples the ball hides.
+    for depth, fr in paired_with_depth(src.frames(phase="environment", streams=("depth", "rgb")), "rgb"):
         T_bd = pose_at.get(round(fr.t, 6))
         if T_bd is None:
             continue
-        # The depth of the same instant tells which circle samples the ball hides.
-        depth_m = (depth_to_metres(depth.data, meta["depth"]) if depth is not None and abs(depth.t - fr.t) < 1e-6
-                   else None)
+        depth_m = depth_to_metres(depth.data, meta["depth"])
         raw = fr.data.ndim == 2
         img = demosaic_grbg(fr.data) if raw else fr.data
         rgb = img.astype(np.float32) / 255.0
