@@ -2,6 +2,8 @@
 import numpy as np
 import pytest
 
+from appfusion.core.shading.environment import env_texels
+from appfusion.core.shading.fast import split_peaks
 from appfusion.core.shading.integrator import make_integrator
 from appfusion.core.shading.procedural_env import office
 from appfusion.core.shading.sphere_lookup import texel_directions
@@ -52,8 +54,27 @@ def test_fast_close_to_exact(env):
         c = np.full(len(n), k)
         Se, Sf = np.asarray(ex.specular(n, v, c)), np.asarray(fa.specular(n, v, c))
         rel = np.abs(Sf - Se).sum(1) / Se.sum(1)
-        assert rel.mean() < 0.06, (ALPHAS[k], rel.mean())
+        assert rel.mean() < 0.02, (ALPHAS[k], rel.mean())
+        # The lamps' edges: sampled alone (no split-off peaks) alpha 0.05 reads p99 11 % here.
+        assert np.percentile(rel, 99) < 0.05, (ALPHAS[k], np.percentile(rel, 99))
     assert fa.nbytes < 2e6
+
+
+def test_split_peaks_known_answer():
+    env = np.full((2, 16, 16, 3), 0.5, np.float32)
+    env[0, 3:5, 7:9] = [40.0, 20.0, 10.0]      # a 2 x 2 lamp, 4 texels of 512
+    clipped, peaks = split_peaks(env)
+    # The threshold is 4 x the 90th percentile of the luminance (0.5): the lamp keeps its
+    # colour at luminance 2, and the excess over it is its 4 texels, nothing else.
+    assert np.allclose(clipped[0, 3:5, 7:9], np.float32([40, 20, 10]) * 2.0 / (70 / 3), rtol=1e-5)
+    assert np.isclose(clipped.mean(-1).max(), 2.0) and np.allclose(clipped[1], 0.5)
+    assert peaks.dirs.shape == (4, 3)
+    excess_l_dw = np.asarray(peaks.radiance * peaks.d_omega[:, None]).sum(0)
+    full, cut = env_texels(env), env_texels(clipped)
+    total = np.asarray(full.radiance * full.d_omega[:, None]).sum(0)
+    kept = np.asarray(cut.radiance * cut.d_omega[:, None]).sum(0)
+    assert np.allclose(kept + excess_l_dw, total, rtol=1e-5)
+    assert split_peaks(np.ones((2, 16, 16, 3), np.float32))[1].dirs.shape == (0, 3)
 
 
 def test_haar_full_coefficients_track_exact(env):

@@ -19,6 +19,13 @@ and each radiance Lbar is read from a box-filtered mip pyramid of the environmen
 the sample's share 1 / (N pdf(w_k)) of the lobe, blending two levels. Split-sum
 prefiltering was tried first and missed the target badly at grazing views (the lobe
 is anisotropic and clipped by the surface's horizon there); see docs/appearance.md.
+
+The lights are summed exactly, not sampled: 32 samples cannot resolve a sharp lobe
+crossing the edge of a lamp 30 times brighter than the room. Each texel's luminance
+above PEAK_FACTOR x the environment's 90th percentile (at most MAX_PEAKS texels, the
+brightest) is split off (:func:`split_peaks`); the sampled estimate runs on the
+clipped environment, whose contrast is now bounded, and the excess texels go through
+the exact sum of :mod:`.exact`. Broad lobes keep the whole environment at 32^2.
 """
 from __future__ import annotations
 
@@ -42,6 +49,8 @@ MIN_RES = 4
 LEVEL_BIAS = -0.5
 COARSE_MIN_ALPHA = 0.15
 COARSE_RES = 32
+PEAK_FACTOR = 4.0
+MAX_PEAKS = 4096
 
 
 def lobe_samples(alpha: float, rings: int = N_RINGS, per_ring: int = N_PER_RING) -> np.ndarray:
@@ -87,6 +96,21 @@ def env_pyramid(env_squares: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
         level = box_down(level)
     return (np.concatenate(parts).astype(np.float32), np.asarray(res, np.int32),
             np.asarray(off, np.int32))
+
+
+def split_peaks(env_squares: np.ndarray) -> tuple[np.ndarray, EnvTexels]:
+    """(2, R, R, 3) -> the clipped environment (2, R, R, 3) and the excess over it as
+    the texels that carry any (P, with P <= MAX_PEAKS; P = 0 for an even environment)."""
+    env = np.asarray(env_squares, np.float64)
+    lum = env.mean(-1)
+    flat = np.sort(lum.ravel())
+    t = PEAK_FACTOR * np.percentile(flat, 90)
+    if flat.size > MAX_PEAKS:
+        t = max(t, flat[-MAX_PEAKS - 1])
+    clipped = env * np.minimum(1.0, t / np.maximum(lum, 1e-30))[..., None]
+    tex = env_texels((env - clipped).astype(np.float32))
+    keep = np.flatnonzero(lum.ravel() > t)
+    return clipped.astype(np.float32), EnvTexels(tex.dirs[keep], tex.radiance[keep], tex.d_omega[keep])
 
 
 def lobe_albedo(alpha: float, env: EnvTexels) -> np.ndarray:
@@ -155,39 +179,48 @@ def _sampled(flat, res, off, samples, levels, albedo, n, wo, cluster):
     return jnp.where((co > 0)[:, None], s * _interp(albedo[cluster], co)[:, None], 0.0)
 
 
+def _sharp(flat, res, off, samples, levels, albedo, alphas, peak_rows, n, wo, cluster):
+    """S of a sharp lobe for (c, 3), (c, 3), (c,): sampled over the clipped environment
+    plus the exact sum over the split-off peaks (peak_rows from texel_rows)."""
+    return (_sampled(flat, res, off, samples, levels, albedo, n, wo, cluster)
+            + specular_chunk(*peak_rows, n, wo, alphas[cluster]))
+
+
 @jax.jit
-def _specular(flat, res, off, samples, levels, alphas, albedo, coarse_dirs, coarse_l_dw, n, wo, cluster,
-              n_broad, n_rows):
+def _specular(flat, res, off, samples, levels, alphas, albedo, coarse_dirs, coarse_l_dw, peak_dirs, peak_l_dw,
+              n, wo, cluster, n_broad, n_rows):
     """S for rows sorted broad lobes first: rows < n_broad by the exact sum over the coarse
-    level (coarse_dirs (T, 3), coarse_l_dw (T, 3)), rows n_broad..n_rows-1 sampled, the rest 0.
+    level (coarse_dirs (T, 3), coarse_l_dw (T, 3)), rows n_broad..n_rows-1 by :func:`_sharp`
+    (peak_dirs (P, 3), peak_l_dw (P, 3)), the rest 0.
 
     n, wo (M, 3), cluster (M,), M a multiple of CHUNK; the counts are traced, so one
     compiled shape serves every split and each path runs only over its own chunks.
     """
     coarse = chunked(partial(specular_chunk, *texel_rows(coarse_dirs, coarse_l_dw)), (n, wo, alphas[cluster]),
                      0, n_broad)
-    sampled = chunked(partial(_sampled, flat, res, off, samples, levels, albedo), (n, wo, cluster),
-                      n_broad, n_rows)
+    sampled = chunked(partial(_sharp, flat, res, off, samples, levels, albedo, alphas,
+                              texel_rows(peak_dirs, peak_l_dw)), (n, wo, cluster), n_broad, n_rows)
     return coarse + sampled
 
 
 @dataclass(frozen=True)
 class FastIntegrator:
     d_table: jnp.ndarray    # padded D over normals, see diffuse_table
-    flat: jnp.ndarray       # (P, 3) env mip pyramid, padded levels end to end
+    flat: jnp.ndarray       # (F, 3) mip pyramid of the clipped env, padded levels end to end
     res: jnp.ndarray        # (L,) level resolutions
     off: jnp.ndarray        # (L,) level offsets into flat
     samples: jnp.ndarray    # (K, N, 3) local half vectors per cluster
     levels: jnp.ndarray     # (K, N) their mip level offsets, see sample_levels
     alphas: jnp.ndarray     # (K,)
     albedo: jnp.ndarray     # (K, N_COS) directional albedo of the lobe over cos_o in [0, 1]
-    coarse: EnvTexels       # the COARSE_RES level, for broad lobes
+    coarse: EnvTexels       # the COARSE_RES level of the whole env, for broad lobes
+    peaks: EnvTexels        # (P,) texels of the excess over the clipped env, see split_peaks
     name: str = "fast"
 
     @property
     def nbytes(self) -> int:
         return int(self.d_table.nbytes + self.flat.nbytes + self.samples.nbytes + self.levels.nbytes + self.albedo.nbytes
-                   + self.coarse.dirs.nbytes + self.coarse.radiance.nbytes + self.coarse.d_omega.nbytes)
+                   + sum(t.dirs.nbytes + t.radiance.nbytes + t.d_omega.nbytes for t in (self.coarse, self.peaks)))
 
     def diffuse(self, n: jnp.ndarray) -> jnp.ndarray:
         """D(n) for unit normals (M, 3) -> (M, 3)."""
@@ -206,9 +239,10 @@ class FastIntegrator:
         order = np.argsort(~broad, kind="stable")
         cap = max(256, 1 << max(m - 1, 0).bit_length())
         pad = ((0, cap - m), (0, 0))
-        c = self.coarse
+        c, p = self.coarse, self.peaks
         got = _specular(self.flat, self.res, self.off, self.samples, self.levels, self.alphas, self.albedo,
-                        c.dirs, c.radiance * c.d_omega[:, None], np.pad(n[order], pad),
+                        c.dirs, c.radiance * c.d_omega[:, None], p.dirs, p.radiance * p.d_omega[:, None],
+                        np.pad(n[order], pad),
                         np.pad(wo[order], pad), np.pad(cluster[order], (0, cap - m)), int(broad.sum()), m)
         out = np.empty((m, 3), np.float32)
         out[order] = np.asarray(got)[:m]
@@ -224,10 +258,11 @@ def _coarse(env_squares: np.ndarray) -> EnvTexels:
 
 def make_fast(env_squares: np.ndarray, alphas: np.ndarray) -> FastIntegrator:
     env = env_texels(env_squares)
-    flat, res, off = env_pyramid(env_squares)
+    clipped, peaks = split_peaks(env_squares)
+    flat, res, off = env_pyramid(clipped)
     a = np.asarray(alphas, np.float32)
     samples = np.stack([lobe_samples(float(x)) for x in a])
     return FastIntegrator(diffuse_table(env), jnp.asarray(flat),
                           jnp.asarray(res), jnp.asarray(off), jnp.asarray(samples),
                           jnp.asarray(sample_levels(samples, a, int(res[0]))), jnp.asarray(a),
-                          jnp.asarray(np.stack([lobe_albedo(float(x), env) for x in a])), _coarse(env_squares))
+                          jnp.asarray(np.stack([lobe_albedo(float(x), env) for x in a])), _coarse(env_squares), peaks)
