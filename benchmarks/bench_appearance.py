@@ -1,9 +1,10 @@
 """Per-frame cost of the albedo stage at 100,000 points and 640x480, and (--sim) its
 accuracy on a virtual Kinect session for each integrator.
 
-Timing: a 14 cm sphere of N points seen from 0.6 m, a ray-cast depth frame and a GRBG
-frame; one frame of pass 1 (demosaic, calibration, registration, histogram update) and
-one of pass 2 (the same registration plus S for the per-frame sample budget and the
+Timing: a 14 cm sphere of N points on the board, seen from 0.6 m and 50 degrees up with
+the board's four white circles in view, a ray-cast depth frame and a GRBG frame; one frame
+of pass 1 (demosaic, calibration, registration, histogram update) and one of pass 2 (the
+same registration plus S for the stage's per-frame sample budget, and for 4096, and the
 eq. 8 sums). Medians over repeats.
 
     .venv/bin/python benchmarks/bench_appearance.py [--points 100000] [--sim] [--sim-frames 120]
@@ -18,7 +19,7 @@ import numpy as np
 
 from appfusion.core.appearance.rho_d import RhoDHistogram
 from appfusion.core.appearance.rho_s import RhoSSums
-from appfusion.core.appearance.stage import _Frames, _specular, run_albedo
+from appfusion.core.appearance.stage import RHO_S_SAMPLES, _Frames, _specular, run_albedo
 from appfusion.core.frames import Frame
 from appfusion.core.recording.writer import default_meta
 from appfusion.core.session import Settings, StageContext
@@ -26,28 +27,54 @@ from appfusion.core.shading.integrator import make_integrator
 from appfusion.core.shading.procedural_env import office
 
 C = np.array([0.0, 0.0, 0.07])
-R = 0.07
+R_SPHERE = 0.07
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """T_board_cam (4, 4) of a camera at eye looking at target (x right, y down, z ahead)."""
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    T[:3, 3] = eye
+    return T
+
+
+def _ray_cast(T_board_cam: np.ndarray, K: np.ndarray, shape: tuple[int, int], markers: dict):
+    """Depth along z (H, W) in metres of the sphere on the board plane z = 0, seen by a camera,
+    and whether each pixel sees a board circle (H, W) bool."""
+    v, u = np.mgrid[0:shape[0], 0:shape[1]]
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    R, o = T_board_cam[:3, :3], T_board_cam[:3, 3]
+    d_board = d @ R.T                                   # rays in the board frame, z component 1 in the camera
+    oc = o - C
+    b = d_board @ oc
+    a = (d_board ** 2).sum(-1)
+    disc = b * b - a * (oc @ oc - R_SPHERE * R_SPHERE)
+    t_sphere = np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / a, np.inf)
+    t_plane = np.where(d_board[..., 2] < 0, -o[2] / np.where(d_board[..., 2] < 0, d_board[..., 2], -1), np.inf)
+    hit = o + t_plane[..., None] * d_board
+    centres = np.asarray(markers["centers_m"], np.float64)
+    on_circle = (((hit[..., None, :2] - centres) ** 2).sum(-1) < float(markers["radius_m"]) ** 2).any(-1)
+    t = np.minimum(t_sphere, t_plane)
+    return np.where(np.isfinite(t), t, 0.0), on_circle & (t_plane < t_sphere)
 
 
 def _scene(n_points: int):
+    """Points and normals (N, 3) of the sphere, T_board_depth, meta, a depth frame (mm) and a
+    GRBG frame of a grey sphere on a grey board with its four white circles in view."""
     rng = np.random.default_rng(0)
     nrm = rng.normal(size=(n_points, 3))
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    pts = (C + R * nrm).astype(np.float32)
-    T = np.eye(4)
-    T[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]     # columns x, y, z: looking along +y, level
-    T[:3, 3] = [0.0, -0.6, 0.07]
+    pts = (C + R_SPHERE * nrm).astype(np.float32)
     meta = default_meta(depth_encoding="depth-mm", phases=[{"name": "albedo"}])
-    K = np.asarray(meta["depth"]["K"])
-    v, u = np.mgrid[0:480, 0:640]
-    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    o = T[:3, :3].T @ (C - T[:3, 3])                     # sphere centre in the camera frame
-    b = d @ o
-    disc = b * b - (o @ o - R * R)
-    t = np.where(disc > 0, b - np.sqrt(np.maximum(disc, 0)), 0.0)
-    depth = np.round(np.clip(t, 0, None) * d[..., 2] * 1000).astype(np.uint16)
-    rgb = np.full((480, 640), 102, np.uint8)
+    T = _look_at(C + 0.6 * np.array([0.0, -np.cos(np.radians(50)), np.sin(np.radians(50))]), C)
+    K_d, K_rgb = np.asarray(meta["depth"]["K"]), np.asarray(meta["rgb"]["K"])
+    depth_m, _ = _ray_cast(T, K_d, (480, 640), meta["markers"])
+    _, white = _ray_cast(T @ np.asarray(meta["rgb"]["T_depth_rgb"]), K_rgb, (480, 640), meta["markers"])
+    depth = np.round(depth_m * 1000).astype(np.uint16)
+    rgb = np.where(white, 230, 102).astype(np.uint8)    # a grey mosaic: every channel the same code
     return pts, nrm.astype(np.float32), T, meta, depth, rgb
 
 
@@ -65,7 +92,7 @@ def _runs_ms(fn, reps):
     return wall, cpu
 
 
-def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(1024, 4096)) -> dict:
+def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(RHO_S_SAMPLES, 4096)) -> dict:
     """Wall and CPU ms of one frame's registration + calibration and histogram update (pass 1),
     and of S + sums per (integrator, budget) (pass 2, the same registration excluded)."""
     pts, nrm, T, meta, depth, rgb = _scene(n_points)
@@ -113,7 +140,7 @@ def collect(quick: bool) -> list:
     from appfusion.benchmarks.common import Metric
 
     integrators = ("fast",) if quick else ("fast", "haar", "exact")
-    r = measure_frame(100_000, 3 if quick else 7, integrators, budgets=(4096,))
+    r = measure_frame(100_000, 3 if quick else 7, integrators, budgets=(RHO_S_SAMPLES,))
     note = f"{r['n_points']} points, {r['seen']} seen, 640x480" + ("; quick: 3 repeats, fast only" if quick else "")
     M = lambda name, v, **kw: Metric(name, float(np.median(v)), "ms", min=min(v), max=max(v), runs=len(v),  # noqa: E731
                                      note=note, **kw)

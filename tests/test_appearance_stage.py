@@ -4,7 +4,7 @@ import types
 import numpy as np
 import pytest
 
-from appfusion.core.appearance.stage import AlbedoResult, run_albedo
+from appfusion.core.appearance.stage import AlbedoResult, per_cluster_draw, run_albedo
 from appfusion.core.frames import Frame
 from appfusion.core.recording.writer import default_meta
 from appfusion.core.session import Settings, StageContext
@@ -101,3 +101,14 @@ def test_missing_environment_is_reported():
     del ctx.results["environment"]
     res, _ = _run(run_albedo(ctx))
     assert res is None and "environment" in ctx.warnings[0]
+
+
+def test_per_cluster_draw_fills_clusters_evenly():
+    labels = np.array([0] * 90 + [1] * 8 + [2] * 30)
+    pick = per_cluster_draw(labels, 30, seed=3)
+    assert len(np.unique(pick)) == 30
+    # 8 of the small cluster, the other 22 split between the two large ones
+    assert np.bincount(labels[pick], minlength=3).tolist() == [11, 8, 11]
+    assert sorted(per_cluster_draw(labels, 500, seed=3)) == list(range(len(labels)))
+    # a different seed draws a different subset of the large cluster
+    assert set(pick) != set(per_cluster_draw(labels, 30, seed=4))
