@@ -20,10 +20,10 @@ rho_s up: the worst cluster's error 49 % -> 33 % (three materials), 23 % -> 21 %
 
 Per frame in pass 2 at most ``rho_s_samples`` (default RHO_S_SAMPLES = 1024) visible points,
 drawn at random with the frame index as seed and shared evenly between the clusters in view
-(``per_cluster_draw``), are evaluated, so the integrator's cost per
-frame is fixed; eq. 8's sums stay unbiased. 1024 instead of 4096 moves rho_s by at most 0.7
-points on the saved three-materials and Fig. 7 sessions and keeps the frame within 10 ms.
-D is evaluated once per point.
+(``per_cluster_draw``), are evaluated, so the integrator's cost per frame is fixed; eq. 8's
+sums stay unbiased. 1024 instead of 4096 moves rho_s by at most 0.7 points on the saved
+three-materials and Fig. 7 sessions and keeps the frame near 10 ms. D is evaluated once per
+point.
 
 Options (``Settings.options["albedo"]``): rho_s_samples, refine, percentile (default
 0.1, the paper's), refine_percentile, robust_k, min_cos (grazing samples rejected, default 0.3), checkpoint_every
@@ -260,8 +260,9 @@ def per_cluster_draw(labels: np.ndarray, budget: int, seed: int) -> np.ndarray:
     random subset of each cluster, the clusters as evenly filled as their sizes allow.
 
     Eq. 8 is a ratio of sums within a cluster, so a cluster's sampling rate in a frame only
-    reweights that frame's samples, never biases the fit; an even share keeps a small cluster (a hoof, a handle) from getting a handful of samples
-    per frame when the draw is uniform over the whole frame.
+    reweights that frame's samples, never biases the fit; an even share keeps a small
+    cluster (a hoof, a handle) from getting a handful of samples per frame when the draw is
+    uniform over the whole frame.
     """
     order = np.random.default_rng(seed).permutation(len(labels))
     lab = labels[order]
