@@ -105,10 +105,14 @@ def test_missing_environment_is_reported():
 
 def test_per_cluster_draw_fills_clusters_evenly():
     labels = np.array([0] * 90 + [1] * 8 + [2] * 30)
-    pick = per_cluster_draw(labels, 30, seed=3)
+    prio = np.random.default_rng(3).random(len(labels))
+    pick = per_cluster_draw(labels, 30, prio)
     assert len(np.unique(pick)) == 30
     # 8 of the small cluster, the other 22 split between the two large ones
     assert np.bincount(labels[pick], minlength=3).tolist() == [11, 8, 11]
-    assert sorted(per_cluster_draw(labels, 500, seed=3)) == list(range(len(labels)))
-    # a different seed draws a different subset of the large cluster
-    assert set(pick) != set(per_cluster_draw(labels, 30, seed=4))
+    assert sorted(per_cluster_draw(labels, 500, prio)) == list(range(len(labels)))
+    # within a cluster the lowest priorities go first
+    big = np.flatnonzero(labels == 0)
+    assert set(pick[labels[pick] == 0]) == set(big[np.argsort(prio[big])[:11]])
+    # other priorities draw a different subset of the large cluster
+    assert set(pick) != set(per_cluster_draw(labels, 30, np.random.default_rng(4).random(len(labels))))

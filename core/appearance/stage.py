@@ -203,7 +203,8 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                     hist.add(idx, np.maximum(y, 0.0) / np.maximum(D[idx], 1e-8))
                 else:
                     keep = np.flatnonzero(seen[idx])
-                    keep = keep[per_cluster_draw(labels[idx[keep]], budget, int(rgb_fr.i))]
+                    prio = np.random.default_rng(int(rgb_fr.i)).random(len(keep))
+                    keep = keep[per_cluster_draw(labels[idx[keep]], budget, prio)]
                     i = idx[keep]
                     S = _specular(integ, frames.N[i], wo[keep], labels[i], budget)
                     y = L[keep] - D[i] * rho_d[i]
@@ -255,16 +256,17 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                         state["n_no_reference"], state["n_frames"])
 
 
-def per_cluster_draw(labels: np.ndarray, budget: int, seed: int) -> np.ndarray:
-    """Indices of at most ``budget`` of the M samples with cluster labels (M,): a uniform
-    random subset of each cluster, the clusters as evenly filled as their sizes allow.
+def per_cluster_draw(labels: np.ndarray, budget: int, priority: np.ndarray) -> np.ndarray:
+    """Indices of at most ``budget`` of the M samples with cluster labels (M,): in each
+    cluster the samples of lowest ``priority`` (M,) float, the clusters as evenly filled
+    as their sizes allow. Random priorities give a uniform random subset of each cluster.
 
     Eq. 8 is a ratio of sums within a cluster, so a cluster's sampling rate in a frame only
     reweights that frame's samples, never biases the fit; an even share keeps a small
     cluster (a hoof, a handle) from getting a handful of samples per frame when the draw is
     uniform over the whole frame.
     """
-    order = np.random.default_rng(seed).permutation(len(labels))
+    order = np.argsort(priority, kind="stable")
     lab = labels[order]
     by_label = np.argsort(lab, kind="stable")
     first = np.searchsorted(lab[by_label], lab[by_label])
