@@ -10,7 +10,7 @@ import pytest
 from appfusion.core.bake.bake import (bake_vertex_labels, bake_vertex_values, dilate_sources,
                                       fill_unseen, rasterize)
 from appfusion.core.bake.export import MAP_FILES, read_obj, write_maps, write_obj
-from appfusion.core.bake.mesh import ball_pivot, boundary_edge_count
+from appfusion.core.bake.mesh import ball_pivot, boundary_edge_count, orient_faces
 from appfusion.core.bake.stage import run_finalize
 from appfusion.core.bake.uv import unwrap
 from appfusion.core.exr import read_exr
@@ -42,7 +42,23 @@ def test_ball_pivot_sphere_is_watertight_genus_zero(sphere_mesh):
     # Faces wind outward: the face normal agrees with the position (centre at the origin).
     tri = m.vertices[m.faces].astype(np.float64)
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    assert (np.einsum("ij,ij->i", fn, tri.mean(1)) > 0).mean() > 0.99
+    assert np.all(np.einsum("ij,ij->i", fn, tri.mean(1)) > 0)
+
+
+def test_orient_faces_turns_exactly_the_faces_wound_against_the_normals(sphere_mesh):
+    p, nrm, m = sphere_mesh
+    faces = m.faces.astype(np.int64)
+    pts, n = p[m.point_index], nrm[m.point_index]
+    turned = np.random.default_rng(2).random(len(faces)) < 0.1
+    bad = faces.copy()
+    bad[turned] = bad[turned][:, [1, 0, 2]]
+    fixed, n_flipped = orient_faces(pts, n, bad)
+    assert n_flipped == turned.sum()
+    # Same triangles, each wound like the original (a cyclic shift of it).
+    np.testing.assert_array_equal(np.sort(fixed, 1), np.sort(faces, 1))
+    for a, b in zip(fixed[turned][:50], faces[turned][:50]):
+        assert any(np.array_equal(np.roll(a, k), b) for k in range(3))
+    assert orient_faces(pts, n, faces)[1] == 0
 
 
 def test_ball_pivot_rejects_bad_input():
@@ -125,10 +141,18 @@ def test_exr_and_obj_round_trip(tmp_path, sphere_mesh):
     _, _, m = sphere_mesh
     uv = rng.random((len(m.vertices), 2)).astype(np.float32)
     write_obj(tmp_path / "mesh.obj", m.vertices, m.faces, uv)
-    v, f, t = read_obj(tmp_path / "mesh.obj")
+    v, f, t, n = read_obj(tmp_path / "mesh.obj")
     np.testing.assert_allclose(v, m.vertices, atol=1e-6)
     np.testing.assert_array_equal(f, m.faces)
     np.testing.assert_allclose(t, uv, atol=1e-6)
+    assert n is None
+    nrm = sphere_mesh[1][m.point_index]
+    write_obj(tmp_path / "mesh.obj", m.vertices, m.faces, uv, nrm)
+    np.testing.assert_allclose(read_obj(tmp_path / "mesh.obj")[3], nrm, atol=1e-5)
+    text = (tmp_path / "mesh.obj").read_text().replace("f 1/1/1 ", "f 1/1/2 ", 1)
+    (tmp_path / "bad.obj").write_text(text)
+    with pytest.raises(ValueError, match="bad.obj:.*one UV"):
+        read_obj(tmp_path / "bad.obj")
     with pytest.raises(ValueError, match="unknown map"):
         write_maps(tmp_path, {"nope": maps["roughness"]})
 
@@ -167,8 +191,11 @@ def test_finalize_stage_writes_the_asset(tmp_path):
     out = tmp_path / "asset"
     for name in MAP_FILES:
         assert (out / MAP_FILES[name]).is_file(), name
-    v, f, uv = read_obj(out / "mesh.obj")
+    v, f, uv, nrm = read_obj(out / "mesh.obj")
     np.testing.assert_array_equal(f, res.faces)
+    # Every face is wound with its corners' normals (Cycles shades a back-wound face dark).
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    assert np.all(np.einsum("ij,ij->i", fn, nrm[f].sum(1)) > 0)
     clusters = json.loads((out / "clusters.json").read_text())["clusters"]
     assert [c["point_count"] for c in clusters] == np.bincount((p[:, 2] > 0).astype(int)).tolist()
     assert clusters[1]["ward_alpha"] == pytest.approx(0.3) and clusters[1]["rho_s"][1] == pytest.approx(0.05)

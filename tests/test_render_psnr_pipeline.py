@@ -19,10 +19,10 @@ bpy = pytest.importorskip("bpy")
 
 from appfusion.appfusion_addon.writers import novel_views as nv  # noqa: E402
 
-# Measured 2026-12-15 at 8bb50b9 (22.52 / 25.64 / 20.04 dB): 120 frames, 20k points, 256^2 maps, 128^2 px at
-# 32 spp. (24.91 / 25.99 / 19.93 before session 3's environment and label changes; the full sessions stayed
-# at 29.9-32.2 dB, docs/accuracy.md.)
-PINNED_VIEWS_DB = (22.5, 26.3, 20.1)
+# Measured 2026-12-20 (22.61 / 28.17 / 20.01 dB, was 22.56 / 26.34 / 20.15 before the mesh carried the
+# points' normals): 120 frames, 20k points, 256^2 maps, 128^2 px at 32 spp. (24.91 / 25.99 / 19.93 before
+# session 3's environment and label changes; the full sessions' figures are in docs/accuracy.md.)
+PINNED_VIEWS_DB = (22.6, 28.1, 20.0)
 MARGIN_DB = 2.0
 
 

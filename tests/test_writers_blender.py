@@ -15,6 +15,7 @@ bpy = pytest.importorskip("bpy")
 from appfusion.appfusion_addon.writers.scene import (build_groundtruth_object, configure_cycles,  # noqa: E402
                                                      render_still, save_blend, write_scan)
 from appfusion.appfusion_addon.writers.tags import SCAN_KEY, owned  # noqa: E402
+from appfusion.core.bake.export import read_obj  # noqa: E402
 from appfusion.core.bake.stage import run_finalize  # noqa: E402
 from appfusion.core.exr import read_exr, write_exr  # noqa: E402
 from appfusion.core.session import Settings, StageContext  # noqa: E402
@@ -55,6 +56,14 @@ def test_write_scan_builds_mesh_material_world(asset_dir):
     me.uv_layers[0].data.foreach_get("uv", uv)
     assert 0 <= uv.min() and uv.max() <= 1
     assert scan.mesh.users_collection[0].name == "pot"
+    # The mesh shades with the OBJ's point normals, not those of its noisy faces.
+    assert me.has_custom_normals
+    corner = np.zeros(9 * f, np.float32)
+    me.corner_normals.foreach_get("vector", corner)
+    loops = np.zeros(3 * f, np.int32)
+    me.loops.foreach_get("vertex_index", loops)
+    obj_n = read_obj(asset_dir / "mesh.obj")[3]
+    np.testing.assert_allclose(corner.reshape(-1, 3), obj_n[loops], atol=2e-3)
     bsdf = next(n for n in scan.material.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
     assert bsdf.distribution == "GGX"
     assert scan.material.node_tree.nodes["Material Output"].inputs["Surface"].links[0].from_node == bsdf

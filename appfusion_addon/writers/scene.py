@@ -40,11 +40,11 @@ def write_scan(scan: str, asset_dir: str | Path, set_world: bool = True, frames:
     if not scan or not isinstance(scan, str):
         raise ValueError(f"scan name must be a non-empty string, got {scan!r}")
     asset_dir = Path(asset_dir)
-    vertices, faces, uv = read_obj(asset_dir / "mesh.obj")
+    vertices, faces, uv, normals = read_obj(asset_dir / "mesh.obj")
     remove_scan(scan)
     coll = tag(bpy.data.collections.new(scan), scan)
     bpy.context.scene.collection.children.link(coll)
-    obj = write_mesh(f"{scan}", vertices, faces, uv, scan, coll)
+    obj = write_mesh(f"{scan}", vertices, faces, uv, scan, coll, normals=normals)
     mat = write_material(f"{scan}_material", asset_dir, scan)
     obj.data.materials.append(mat)
     center, radius = _bounds(vertices)

@@ -43,35 +43,42 @@ def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray, uv: np.
     return path
 
 
-def read_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """vertices (V, 3) float32, faces (F, 3) int32, uv (V, 2) float32 from an OBJ written by
-    ``write_obj`` (one UV per vertex, triangles)."""
+def read_obj(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """vertices (V, 3) float32, faces (F, 3) int32, uv (V, 2) float32 and normals (V, 3)
+    float32 (None when the file has none) from an OBJ written by ``write_obj`` (one UV and
+    normal per vertex, triangles)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such mesh file")
-    v, vt, f = [], [], []
+    v, vt, vn, f = [], [], [], []
     for n, line in enumerate(path.read_text().splitlines(), 1):
         tag, _, rest = line.partition(" ")
         if tag == "v":
             v.append(rest.split())
         elif tag == "vt":
             vt.append(rest.split()[:2])
+        elif tag == "vn":
+            vn.append(rest.split())
         elif tag == "f":
             corners = rest.split()
             if len(corners) != 3:
                 raise ValueError(f"{path}:{n}: expected triangles, got a face with {len(corners)} corners")
             ids = [c.split("/") for c in corners]
-            if any(len(c) < 2 or c[0] != c[1] for c in ids):
-                raise ValueError(f"{path}:{n}: expected one UV per vertex (f v/v ...), got {rest!r}")
+            if any(len(c) < 2 or c[0] != c[1] or (len(c) > 2 and c[2] != c[0]) for c in ids):
+                raise ValueError(f"{path}:{n}: expected one UV (and normal) per vertex (f v/v or v/v/v ...), "
+                                 f"got {rest!r}")
             f.append([c[0] for c in ids])
     verts = np.asarray(v, np.float32).reshape(-1, 3)
     uv = np.asarray(vt, np.float32).reshape(-1, 2)
     faces = np.asarray(f, np.int64).reshape(-1, 3) - 1
     if len(uv) != len(verts):
         raise ValueError(f"{path}: {len(verts)} vertices but {len(uv)} UVs")
+    normals = np.asarray(vn, np.float32).reshape(-1, 3) if vn else None
+    if normals is not None and len(normals) != len(verts):
+        raise ValueError(f"{path}: {len(verts)} vertices but {len(normals)} normals")
     if len(faces) and (faces.min() < 0 or faces.max() >= len(verts)):
         raise ValueError(f"{path}: face index out of range for {len(verts)} vertices")
-    return verts, faces.astype(np.int32), uv
+    return verts, faces.astype(np.int32), uv, normals
 
 
 def write_maps(out_dir: str | Path, maps: dict[str, np.ndarray]) -> dict[str, str]:

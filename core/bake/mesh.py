@@ -27,6 +27,7 @@ class PivotMesh:
     spacing_m: float
     n_holes_filled: int
     n_faces_removed: int
+    n_faces_flipped: int
 
 
 def point_spacing(points: np.ndarray) -> float:
@@ -70,11 +71,30 @@ def ball_pivot(points: np.ndarray, normals: np.ndarray, spacing_m: float | None 
     if len(faces) == 0:
         raise ValueError(f"ball pivoting made no faces from {len(points)} points "
                          f"(spacing {spacing:.4g} m); are the points a surface sample?")
+    faces, n_flipped = orient_faces(points, normals, faces)
     used = np.unique(faces)
     remap = np.full(len(points), -1, np.int64)
     remap[used] = np.arange(len(used))
     return PivotMesh(points[used].astype(np.float32), remap[faces].astype(np.int32), used,
-                     spacing, n_filled, max(0, n_pivoted + n_filled - len(faces)))
+                     spacing, n_filled, max(0, n_pivoted + n_filled - len(faces)), n_flipped)
+
+
+def orient_faces(points: np.ndarray, normals: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """``faces (F, 3)`` into ``points (N, 3)``, each wound so that its normal agrees with the
+    sum of its corners' unit ``normals (N, 3)``; returns the faces and how many were turned.
+
+    Ball pivoting and the hole filling leave 1-2 % of the faces wound against the points'
+    normals (1.3 % on the three-materials scan, 2.3 % on Spot's). Cycles takes the side a ray
+    hits from the face's winding, so there a vertex's own normal shades the back side: dark
+    specks once the mesh carries the points' normals.
+    """
+    P = np.asarray(points, np.float64)
+    F = np.asarray(faces, np.int64)
+    fn = np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]])
+    back = np.einsum("ij,ij->i", fn, np.asarray(normals, np.float64)[F].sum(1)) < 0
+    F = F.copy()
+    F[back] = F[back][:, [0, 2, 1]]
+    return F, int(back.sum())
 
 
 def _clean(mesh, min_component_fraction: float) -> tuple[np.ndarray, int]:
