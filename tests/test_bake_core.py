@@ -101,6 +101,24 @@ def test_bake_reproduces_constant_and_linear_fields(sphere_mesh):
     np.testing.assert_allclose(z[tm.covered], p3[:, 2], atol=1e-6)
 
 
+def test_unwrap_charts_every_face_of_a_finely_sampled_scan():
+    # 20k points on a 3 cm sphere give faces of 0.2 mm^2 (median), 30 % of them in metres under
+    # xatlas's degenerate-area threshold (1.2e-7): unscaled, those got no chart and uv (0, 0).
+    p, nrm = sphere_points(20_000, radius=0.03)
+    m = ball_pivot(p, nrm)
+    tri = m.vertices[m.faces].astype(np.float64)
+    area3 = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    assert (area3 < 1.2e-7).mean() > 0.2
+    atlas = unwrap(m.vertices, m.faces, 512)
+    e = atlas.uv[atlas.faces].astype(np.float64) * 512
+    area2 = 0.5 * np.abs((e[:, 1, 0] - e[:, 0, 0]) * (e[:, 2, 1] - e[:, 0, 1])
+                         - (e[:, 2, 0] - e[:, 0, 0]) * (e[:, 1, 1] - e[:, 0, 1]))
+    assert np.all(area2 > 1e-4)
+    # Texels per unit area about equal over the faces: no face shrunk to a point.
+    ratio = area2 / area3
+    assert np.percentile(ratio, 1) > 0.2 * np.median(ratio)
+
+
 def test_dilation_fills_seams_from_the_nearest_chart_texel():
     valid = np.zeros((6, 6), bool)
     valid[2, 2] = True

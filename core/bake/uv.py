@@ -48,10 +48,16 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int = 2048,
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
     if not area > 0:
         raise ValueError("faces: the mesh has zero surface area; nothing to unwrap")
+    # xatlas takes a face whose area is under FLT_EPSILON (1.2e-7) in the input's units for
+    # degenerate, leaves it out of every chart and gives it uv (0, 0). In metres that was a
+    # third of a 100k-point scan's faces (0.06 mm^2 median), all textured by one texel, and
+    # their holes cut the charts up (9,081 charts; 93 once scaled). Scaled to a mean face
+    # area of 1, every face counts; the charts and uv do not depend on the scale otherwise.
+    scale = np.sqrt(len(faces) / area)
     atlas = xatlas.Atlas()
-    atlas.add_mesh(vertices, faces)
+    atlas.add_mesh(np.ascontiguousarray((vertices - vertices.mean(0)) * scale, np.float32), faces)
     pack = xatlas.PackOptions()
-    pack.texels_per_unit = float(texture_size * np.sqrt(_SURFACE_FILL / area))
+    pack.texels_per_unit = float(texture_size * np.sqrt(_SURFACE_FILL / len(faces)))
     pack.padding = int(padding_px)
     pack.bilinear = True
     atlas.generate(xatlas.ChartOptions(), pack)
