@@ -27,6 +27,7 @@ from appfusion.core.kinect.emulator import TICKS_PER_FRAME, EmulatedKinect, Faul
 from appfusion.core.kinect.errors import DeviceGone
 from appfusion.core.kinect.live import LiveSource
 from appfusion.core.kinect.modes import MODES
+from appfusion.core.kinect.packets import SOF, parse_header
 from appfusion.core.recording.reader import RecordingSource
 from appfusion.core.recording.validate import validate_recording
 from appfusion.core.session import Progress, Session
@@ -52,6 +53,7 @@ class PacketFaults:
         self.inner, self.burst, self.burst_len, self.dup, self.swap = inner, burst, burst_len, dup, swap
         self.rng = np.random.default_rng(seed)
         self.bursts = 0
+        self.sof_delivered: set[tuple[int, int]] = set()   # (stream flag, device timestamp)
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
@@ -75,6 +77,10 @@ class PacketFaults:
             for j in range(len(out) - 1):
                 if self.rng.random() < self.swap:
                     out[j], out[j + 1] = out[j + 1], out[j]
+            for p in out:
+                h = parse_header(p)
+                if h is not None and h.kind == SOF:
+                    self.sof_delivered.add((h.stream_flag, h.timestamp))
             on_packets(out)
         return self.inner.start_iso(endpoint, mangled, on_end, n_transfers, packets_per_transfer)
 
@@ -127,6 +133,14 @@ class Capture:
         return self
 
 
+def _sof_reached(cap: Capture, stream: str, f) -> bool:
+    """Whether frame ``f``'s start-of-frame packet reached the host intact."""
+    if 0 in f.lost or 0 in f.corrupted:
+        return False
+    delivered = getattr(cap.transport, "sof_delivered", None)
+    return delivered is None or (MODES[stream].flag, f.device_ts) in delivered
+
+
 def check_recording(cap: Capture, exact_damage: bool = True) -> dict:
     """The recording validates, reads back equal to what was sent, and accounts for every
     frame sent; returns counts for the report."""
@@ -154,14 +168,16 @@ def check_recording(cap: Capture, exact_damage: bool = True) -> dict:
         lines = [e for e in rec.entries if e["stream"] == stream]
         rec_ts = [e["device_ts"] for e in lines]
         assert rec_ts == sorted(rec_ts) and len(set(rec_ts)) == len(rec_ts)
-        lead = sum(t < rec_ts[0] for t in sent_ts) if rec_ts else len(sent_ts)
-        # Before the first start-of-frame is caught nothing is synced, so a loss there cannot be
-        # counted: the host may join mid-frame (1), and each following frame whose start-of-frame
-        # packet a burst or a swap takes is lost unsynced too. Thread timing decides which packets
-        # the faults hit, so this varies run to run: with test_bursts' rates (a 40-packet burst at
-        # 0.002 per packet, swaps at 0.02) a start is taken with p ~ 0.12, so 4 leading frames
-        # happen in about 0.2 % of runs per stream, 5 in 0.02 %.
-        assert lead <= 4, f"{stream}: {lead} frames before the first recorded one"
+        # Before the first start-of-frame is caught nothing is synced, so those frames cannot be
+        # announced: the host may join mid-frame (1), and every frame whose start-of-frame packet
+        # never reached it is lost unsynced. Frames the recorder's queue dropped before its first
+        # line (a slow start under load) are announced on that line.
+        first_ts = rec_ts[0] if rec_ts else float("inf")
+        lead = [f for f in cap.emu.sent[stream] if f.device_ts < first_ts]
+        unsynced = sum(not _sof_reached(cap, stream, f) for f in lead)
+        announced_first = sum(lines[0].get(k, 0) for k in ANNOUNCED) if lines else 0
+        assert len(lead) <= 1 + unsynced + announced_first, \
+            f"{stream}: {len(lead)} frames before the first recorded one, {unsynced} of them unsynced"
         for a, b, line in zip(rec_ts, rec_ts[1:], lines[1:]):
             # by the device clock: frames the host missed during a stall were never 'sent' to it
             missing = round((b - a) / TICKS_PER_FRAME) - 1
