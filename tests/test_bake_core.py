@@ -110,6 +110,8 @@ def test_unwrap_charts_every_face_of_a_finely_sampled_scan():
     area3 = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     assert (area3 < 1.2e-7).mean() > 0.2
     atlas = unwrap(m.vertices, m.faces, 512)
+    # The mesh goes to xatlas in about 20 pieces; the atlas's faces come back in input order.
+    assert np.array_equal(atlas.vertex_source[atlas.faces], m.faces)
     e = atlas.uv[atlas.faces].astype(np.float64) * 512
     area2 = 0.5 * np.abs((e[:, 1, 0] - e[:, 0, 0]) * (e[:, 2, 1] - e[:, 0, 1])
                          - (e[:, 2, 0] - e[:, 0, 0]) * (e[:, 1, 1] - e[:, 0, 1]))

@@ -1,6 +1,7 @@
 """UV atlas by xatlas.
 
-xatlas splits vertices along chart seams, so the atlas has its own vertex list:
+xatlas splits vertices along chart seams (and the mesh is cut into pieces before it,
+see ``_PIECE_FACES``), so the atlas has its own vertex list:
 ``vertex_source`` says which input vertex each atlas vertex copies.
 """
 from __future__ import annotations
@@ -28,6 +29,14 @@ class UVAtlas:
 # just under the map size (30k points: 908² for a 1024² map at 0.3, 1090² at 0.5).
 _SURFACE_FILL = 0.4
 
+# Faces per piece the mesh is cut into before xatlas sees it (in units of the mean face).
+# On a smooth surface xatlas grows charts of tens of thousands of faces; when LSCM folds
+# one, its fallback (PiecewiseParam) is quadratic in the chart and took minutes on a 60k-
+# point sphere. Pieces go in as separate meshes, which xatlas never joins, so no chart
+# can be larger. 2000 took the saved spot and fig7 scans from 125 / 183 s to 14 / 13 s,
+# and the 100k-point sphere from over 15 minutes to seconds (docs/asset.md).
+_PIECE_FACES = 2000.0
+
 
 def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int = 2048,
            padding_px: int = 2) -> UVAtlas:
@@ -54,17 +63,46 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int = 2048,
     # their holes cut the charts up (9,081 charts; 93 once scaled). Scaled to a mean face
     # area of 1, every face counts; the charts and uv do not depend on the scale otherwise.
     scale = np.sqrt(len(faces) / area)
+    x = (vertices - vertices.mean(0)) * scale
     atlas = xatlas.Atlas()
-    atlas.add_mesh(np.ascontiguousarray((vertices - vertices.mean(0)) * scale, np.float32), faces)
+    pieces = []
+    order, piece_face_lists = _pieces(x, faces.astype(np.int64))
+    for piece_faces in piece_face_lists:
+        piece_vertices, local = np.unique(piece_faces.ravel(), return_inverse=True)
+        atlas.add_mesh(np.ascontiguousarray(x[piece_vertices], np.float32),
+                       np.ascontiguousarray(local.reshape(-1, 3), np.uint32))
+        pieces.append(piece_vertices)
     pack = xatlas.PackOptions()
     pack.texels_per_unit = float(texture_size * np.sqrt(_SURFACE_FILL / len(faces)))
     pack.padding = int(padding_px)
     pack.bilinear = True
     atlas.generate(xatlas.ChartOptions(), pack)
-    vmapping, indices, uvs = atlas[0]
+    sources, face_blocks, uv_blocks, offset = [], [], [], 0
+    for i, piece_vertices in enumerate(pieces):
+        vmapping, indices, uvs = atlas[i]
+        sources.append(piece_vertices[vmapping])
+        face_blocks.append(indices.astype(np.int64) + offset)
+        uv_blocks.append(uvs)
+        offset += len(vmapping)
+    vmapping, uvs = np.concatenate(sources), np.concatenate(uv_blocks)
+    indices = np.empty((len(faces), 3), np.int64)
+    indices[order] = np.concatenate(face_blocks)  # back in the input's face order
     # xatlas normalises u and v by the atlas's own width and height; rescale to one
     # square so texels stay square whatever the packed aspect ratio.
     w, h = atlas.width, atlas.height
     uvs = uvs * (np.array([w, h], np.float32) / max(w, h))
     return UVAtlas(vmapping.astype(np.int64), indices.astype(np.int32), uvs.astype(np.float32),
                    int(atlas.chart_count))
+
+
+def _pieces(x: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Faces (F, 3) grouped by the cube of side sqrt(_PIECE_FACES) that holds their centroid;
+    ``x (V, 3)`` is scaled to a mean face area of 1, so a surface crossing a cube leaves
+    about _PIECE_FACES faces in it. Returns the face order (F,) that lists the pieces one
+    after another, and the pieces as (Fi, 3) arrays of input vertex indices."""
+    cell = np.floor(x[faces].mean(1) / np.sqrt(_PIECE_FACES)).astype(np.int64)
+    _, piece = np.unique(cell, axis=0, return_inverse=True)
+    piece = piece.ravel()
+    order = np.argsort(piece, kind="stable")
+    bounds = np.cumsum(np.bincount(piece))[:-1]
+    return order, np.split(faces[order], bounds)
