@@ -239,7 +239,7 @@ def demo(out: str | Path, frames: int | None = None, settings: Settings | None =
     if force or not (rec / "frames.jsonl").is_file():
         log(f"[demo] simulating the virtual Kinect session '{preset}' -> {rec}")
         simulate_recording(preset, rec, seed=(settings.seed if settings else 0), frames=frames,
-                           progress=progress_printer("simulate", log), overwrite=True)
+                           progress=progress_printer("simulate", log), overwrite=True, workers=os.cpu_count() or 1)
     log(f"[demo] simulation ready in {time.perf_counter() - t0:.1f} s")
     report = scan(str(rec), out / "asset", settings=settings, force=True, log=log)
     report["output_dir"] = str(out / "asset")

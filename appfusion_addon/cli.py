@@ -62,6 +62,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--seed", type=_positive_int("--seed", 0, 2**31 - 1), default=0)
     s.add_argument("--frames", type=_positive_int("--frames", 10, 100000), default=None)
+    s.add_argument("--workers", type=_positive_int("--workers", 1, 64), default=os.cpu_count() or 1,
+                   help="processes rendering the shots (default: one per core)")
 
     i = sub.add_parser("import", help="convert fakenect or 7-Scenes data to a recording")
     i.add_argument("src", type=Path)
@@ -109,7 +111,7 @@ def _cmd_simulate(args) -> int:
         raise ValueError(f"--preset {args.preset!r} is not one of {', '.join(PRESETS)}")
     t0 = time.perf_counter()
     path = simulate_recording(args.preset, args.out, seed=args.seed, frames=args.frames,
-                              progress=progress_printer("simulate"))
+                              progress=progress_printer("simulate"), workers=args.workers)
     print(f"[simulate] wrote {path} in {time.perf_counter() - t0:.1f} s", flush=True)
     return 0
 

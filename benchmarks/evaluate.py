@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -65,7 +66,7 @@ def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, 
     rec = root / f"{preset}-s{seed}-{frames or 'full'}.afrec"
     if not (rec / "frames.jsonl").is_file() or len(RecordingSource(rec)) != len(VirtualKinect(preset, seed, frames)):
         log(f"[evaluate] simulating {preset} (seed {seed})")
-        simulate_recording(preset, rec, seed=seed, frames=frames, overwrite=True)
+        simulate_recording(preset, rec, seed=seed, frames=frames, overwrite=True, workers=os.cpu_count() or 1)
     src = RecordingSource(rec)
     # Evaluation uses the true cluster count, as a user would choose it for the object.
     materials = src.groundtruth.materials if src.groundtruth is not None else None

@@ -2,6 +2,7 @@
 device's, recordings that pass both validators."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -100,6 +101,20 @@ def test_recording_passes_both_validators(tmp_path):
     assert gt.object["vertices"][:, 2].min() >= -1e-9 and gt.json("board.json")["white_rho_d"][0] == 0.8
     rgb = [e["i"] for e in src.entries if e["stream"] == "rgb"]
     assert all(len(gt.jsonl("poses.jsonl")[i]["rgb_gain"]) == 3 for i in rgb)
+
+
+def test_rendering_in_worker_processes_writes_the_same_recording(tmp_path):
+    a = simulate_recording("three-materials", tmp_path / "a.afrec", seed=2, frames=16)
+    b = simulate_recording("three-materials", tmp_path / "b.afrec", seed=2, frames=16, workers=2)
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file() and p.name != "recording.json")
+    assert len(files) > 16 and files == sorted(p.relative_to(b) for p in b.rglob("*")
+                                               if p.is_file() and p.name != "recording.json")
+    for f in files:
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+    meta = [json.loads((r / "recording.json").read_text()) for r in (a, b)]
+    for m in meta:
+        m.pop("created")
+    assert meta[0] == meta[1]
 
 
 def test_white_sheet_session(tmp_path):

@@ -243,21 +243,60 @@ class VirtualKinect:
 
 
 def simulate_recording(preset: str, out: str | Path, seed: int = 0, frames: int | None = None,
-                       progress: Callable[[int, int], None] | None = None, overwrite: bool = False) -> Path:
+                       progress: Callable[[int, int], None] | None = None, overwrite: bool = False,
+                       workers: int = 1) -> Path:
     """Write the session of ``preset`` as a recording (format v1, with groundtruth/) at ``out``.
 
-    progress(done, total) is called after each frame. Returns the recording's path.
+    progress(done, total) is called after each frame. ``workers`` > 1 renders the shots in
+    that many worker processes (the same bytes: every shot has its own random stream); the
+    writing stays in this process, in order. Returns the recording's path.
     """
     vk = VirtualKinect(preset, seed, frames)
     out = Path(out)
+    shots = sorted({k for _, k, _ in vk.entries})
+    renders = _rendered_in_workers((preset, seed, frames), shots, workers) if workers > 1 else None
     with RecordingWriter(out, vk.meta, overwrite=overwrite) as w:
         w.write_groundtruth(**vk.groundtruth())
-        for fr in vk.frames():
-            i = w.write_frame(fr.stream, fr.phase, fr.t, fr.data, **fr.extra)
-            extra = {}
-            if fr.stream == "rgb":
-                extra["rgb_gain"] = vk.render_shot(vk.shots[vk.entries[i][1]])["rgb_gain"]
-            w.write_pose(i, vk.pose(fr.i), **extra)
+        for _, shot, stream in vk._selected(None, None, 0):
+            if renders is not None and (vk._cache is None or vk._cache[0] != shot.index):
+                vk._cache = next(renders)
+            images = vk.render_shot(shot)
+            j = w.write_frame(stream, shot.phase, shot.t, images[stream], **vk._extra(shot, stream))
+            w.write_pose(j, shot.T_board_depth, **({"rgb_gain": images["rgb_gain"]} if stream == "rgb" else {}))
             if progress is not None:
-                progress(i + 1, len(vk))
+                progress(j + 1, len(vk))
     return out
+
+
+_WORKER_VK: VirtualKinect | None = None
+
+
+def _worker_init(preset: str, seed: int, frames: int | None) -> None:
+    global _WORKER_VK
+    _WORKER_VK = VirtualKinect(preset, seed, frames)
+
+
+def _worker_render(k: int) -> tuple[int, dict[str, np.ndarray]]:
+    shot = _WORKER_VK.shots[k]
+    return shot.index, _WORKER_VK.render_shot(shot)
+
+
+def _rendered_in_workers(args: tuple, shots: list[int], workers: int) -> Iterator[tuple[int, dict]]:
+    """(Shot.index, render_shot's images) for the shots at positions ``shots`` in order, rendered by ``workers``
+    spawned processes, at most 3 per worker ahead of the consumer (bounded memory)."""
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+    from itertools import islice
+    from multiprocessing import get_context
+
+    # spawn, not fork: the parent may hold jax's and open3d's threads.
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
+                             initargs=args) as pool:
+        todo = iter(shots)
+        pending = deque(pool.submit(_worker_render, k) for k in islice(todo, 3 * workers))
+        while pending:
+            done = pending.popleft().result()
+            nxt = next(todo, None)
+            if nxt is not None:
+                pending.append(pool.submit(_worker_render, nxt))
+            yield done
