@@ -253,18 +253,17 @@ def simulate_recording(preset: str, out: str | Path, seed: int = 0, frames: int 
     """
     vk = VirtualKinect(preset, seed, frames)
     out = Path(out)
-    shots = sorted({k for _, k, _ in vk.entries})
-    renders = _rendered_in_workers((preset, seed, frames), shots, workers) if workers > 1 else None
+    # Frames are numbered shot by shot, each shot's streams in order (VirtualKinect.entries).
+    images_per_shot = (_rendered_in_workers((preset, seed, frames), len(vk.shots), workers) if workers > 1
+                       else map(vk.render_shot, vk.shots))
     with RecordingWriter(out, vk.meta, overwrite=overwrite) as w:
         w.write_groundtruth(**vk.groundtruth())
-        for _, shot, stream in vk._selected(None, None, 0):
-            if renders is not None and (vk._cache is None or vk._cache[0] != shot.index):
-                vk._cache = next(renders)
-            images = vk.render_shot(shot)
-            j = w.write_frame(stream, shot.phase, shot.t, images[stream], **vk._extra(shot, stream))
-            w.write_pose(j, shot.T_board_depth, **({"rgb_gain": images["rgb_gain"]} if stream == "rgb" else {}))
-            if progress is not None:
-                progress(j + 1, len(vk))
+        for shot, images in zip(vk.shots, images_per_shot):
+            for stream in shot.streams:
+                j = w.write_frame(stream, shot.phase, shot.t, images[stream], **vk._extra(shot, stream))
+                w.write_pose(j, shot.T_board_depth, **({"rgb_gain": images["rgb_gain"]} if stream == "rgb" else {}))
+                if progress is not None:
+                    progress(j + 1, len(vk))
     return out
 
 
@@ -276,14 +275,13 @@ def _worker_init(preset: str, seed: int, frames: int | None) -> None:
     _WORKER_VK = VirtualKinect(preset, seed, frames)
 
 
-def _worker_render(k: int) -> tuple[int, dict[str, np.ndarray]]:
-    shot = _WORKER_VK.shots[k]
-    return shot.index, _WORKER_VK.render_shot(shot)
+def _worker_render(k: int) -> dict[str, np.ndarray]:
+    return _WORKER_VK.render_shot(_WORKER_VK.shots[k])
 
 
-def _rendered_in_workers(args: tuple, shots: list[int], workers: int) -> Iterator[tuple[int, dict]]:
-    """(Shot.index, render_shot's images) for the shots at positions ``shots`` in order, rendered by ``workers``
-    spawned processes, at most 3 per worker ahead of the consumer (bounded memory)."""
+def _rendered_in_workers(args: tuple, n_shots: int, workers: int) -> Iterator[dict[str, np.ndarray]]:
+    """render_shot's images for shots 0..n_shots-1 in order, rendered by ``workers`` spawned
+    processes, at most 3 per worker ahead of the consumer (bounded memory)."""
     from collections import deque
     from concurrent.futures import ProcessPoolExecutor
     from itertools import islice
@@ -292,7 +290,7 @@ def _rendered_in_workers(args: tuple, shots: list[int], workers: int) -> Iterato
     # spawn, not fork: the parent may hold jax's and open3d's threads.
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
                              initargs=args) as pool:
-        todo = iter(shots)
+        todo = iter(range(n_shots))
         pending = deque(pool.submit(_worker_render, k) for k in islice(todo, 3 * workers))
         while pending:
             done = pending.popleft().result()
