@@ -14,17 +14,21 @@ BATCH = 100_000
 
 
 @lru_cache(maxsize=None)
-def _noisy_buffer(alpha, n, rel_noise, seed, rho_d=0.3, rho_s=0.2):
-    """Kinect-like samples with multiplicative speckle noise, one buffer (E, NCH)."""
+def _noisy_buffer(alpha, n, rel_noise, seed, rho_d=0.3, rho_s=0.2, clip=np.inf, speckle_k=0.0):
+    """Kinect-like samples with multiplicative speckle noise, one buffer (E, NCH): normal
+    of relative sd ``rel_noise``, or Gamma of shape ``speckle_k`` and mean 1 (the emitter's
+    pattern); values above ``clip`` read as ``clip`` and are flagged, like a clipped sensor."""
     rng = np.random.default_rng(seed)
     s = jnp.asarray(hbsab.empty(1, RES))
     for start in range(0, n, BATCH):
         wi, wo = sim51.random_pairs(rng, BATCH, 0.5, 0.075)
         val = np.asarray(ward_brdf(rho_d, rho_s, jnp.float32(alpha), jnp.asarray(wi), jnp.asarray(wo)))
-        val = val * (1.0 + rel_noise * rng.normal(size=BATCH)).astype(np.float32)
+        gain = rng.gamma(speckle_k, 1.0 / speckle_k, BATCH) if speckle_k else 1.0 + rel_noise * rng.normal(size=BATCH)
+        val = val * gain.astype(np.float32)
         valid = np.arange(BATCH) < n - start
         s = hbsab.update(s, jnp.zeros(BATCH, jnp.int32), jnp.asarray(wi), jnp.asarray(wo),
-                         jnp.asarray(val), jnp.asarray(valid), res=RES, min_cos=0.15)
+                         jnp.asarray(np.minimum(val, clip)), jnp.asarray(valid), res=RES, min_cos=0.15,
+                         saturated=jnp.asarray(val >= clip))
     return s[0]
 
 
@@ -76,3 +80,17 @@ def test_too_few_samples_is_not_ok():
     buf = _noisy_buffer(0.2, 300, 0.0, 4)
     r = fit(buf, FitConfig(w_min=5.0, diffuse="fit"))
     assert not bool(r["ok"]) and int(r["n_samples"]) < 12
+
+
+def test_clipped_samples_are_censored_not_dropped():
+    # A sharp lobe whose peak clips at under half its height (as on the virtual Kinect's
+    # glossy material): averages without the clipped samples are low where the lobe is
+    # high, and the lobe reads broad.
+    alpha = 0.06
+    buf = _noisy_buffer(alpha, 1_000_000, 0.0, 7, rho_d=0.3, rho_s=0.3, clip=3.0, speckle_k=1.6)
+    assert float(hbsab.averages(buf)["sat"].max()) > 0.5
+    cfg = FitConfig(w_min=5.0, diffuse="fit")
+    censored = fit(buf, cfg)
+    unmarked = fit(buf.at[:, hbsab.WS:].set(0.0), cfg)
+    assert bool(censored["ok"]) and abs(float(censored["alpha"]) - alpha) / alpha < 0.03
+    assert (float(unmarked["alpha"]) - alpha) / alpha > 0.2

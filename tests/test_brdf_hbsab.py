@@ -69,6 +69,22 @@ def test_grazing_nonfinite_and_padding_never_enter():
     assert np.isclose(s[..., hbsab.W].sum(), 1.0) and np.isclose(s[..., hbsab.WV].sum(), 1.0)
 
 
+def test_clipped_samples_are_counted_with_their_clipped_value_as_a_bound():
+    res = 8
+    wo = np.array([[0, 0, 1.0]] * 4, np.float32)
+    vals = np.array([1.0, 3.0, 10.0, 10.0], np.float32)
+    clipped = np.array([False, False, True, True])
+    sums = hbsab.update(jnp.asarray(hbsab.empty(1, res)), jnp.zeros(4, jnp.int32), jnp.asarray(wo),
+                        jnp.asarray(wo), jnp.asarray(vals), jnp.ones(4, bool), res=res, min_cos=0.1,
+                        saturated=jnp.asarray(clipped))
+    a = {k: np.asarray(v)[0] for k, v in hbsab.averages(sums).items()}
+    e = int(sphere_map.texel_index(sphere_map.hemi_to_square(wo[0]), res))
+    # The average leaves the clipped samples out; the bound counts them at their clipped value.
+    assert a["v"][e] == pytest.approx(2.0) and a["w"][e] == pytest.approx(2.0)
+    assert a["sat"][e] == pytest.approx(0.5) and a["w_all"][e] == pytest.approx(4.0)
+    assert a["v_low"][e] == pytest.approx(6.0)
+
+
 def test_bistatic_ratio_q():
     # wi, wo at +-20 deg about the normal: h = n, q = cos(0) / sqrt(cos20 cos20) = 1 / cos 20.
     t = np.radians(20)

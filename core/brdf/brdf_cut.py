@@ -358,8 +358,9 @@ def cluster_sums(leaf_sums: np.ndarray, leaf_weights: np.ndarray, leaf_diffuse: 
         if len(nz):
             out[k] = np.tensordot(leaf_weights[nz, k], leaf_sums[nz], 1)
             if leaf_diffuse is not None:
-                out[k, :, hbsab.WV] -= np.tensordot(leaf_weights[nz, k] * leaf_diffuse[nz],
-                                                    leaf_sums[nz, :, hbsab.W], 1)
+                for sum_v, sum_w in ((hbsab.WV, hbsab.W), (hbsab.WSV, hbsab.WS)):
+                    out[k, :, sum_v] -= np.tensordot(leaf_weights[nz, k] * leaf_diffuse[nz],
+                                                     leaf_sums[nz, :, sum_w], 1)
     return out
 
 

@@ -37,8 +37,9 @@ class FitConfig:
     bistatic: use the entries' mean q; centroid: place samples at their centroid; subsamples:
     the model of an entry is the lobe averaged over a subsamples^2 grid spanning one entry
     (around the centroid), since its samples spread over the entry (1 = a point model); sat_tol:
-    entries where saturated samples hold more than this share of the weight are dropped
-    (their average is biased low); grid: alphas (0.01 .. 1.5) tried for the start; min_entries:
+    entries where saturated samples hold more than this share of the weight are censored
+    samples, a lower bound (the model is penalised only below it), the others two-sided
+    samples of the average with the clipped samples at their clipped value; grid: alphas (0.01 .. 1.5) tried for the start; min_entries:
     fewer samples than this and the fit is not run; iters: LM iterations."""
 
     w_min: float = 1.0
@@ -47,7 +48,7 @@ class FitConfig:
     bistatic: bool = False
     centroid: bool = True
     subsamples: int = 4
-    sat_tol: float = 0.1
+    sat_tol: float = 0.05
     min_entries: int = 12
     iters: int = 40
     grid: int = 64
@@ -64,10 +65,16 @@ class FitConfig:
 
 
 def samples(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
-    """BRDF samples of one buffer (E, NCH): mask, weight, value, q, each (E,), and cos_h (E, s^2)
-    of the entry's subsample grid."""
+    """BRDF samples of one buffer (E, NCH): mask (two-sided samples), low (censored samples:
+    lower bounds), weight, value, q, each (E,), and cos_h (E, s^2) of the entry's subsample grid.
+
+    The value is the average with clipped samples at their clipped value (``v_low``): with
+    none clipped the plain average, with a few a slightly low one, and with many a bound.
+    """
     a = hbsab.averages(sums)
-    mask = (a["w"] > cfg.w_min) & (a["sat"] <= cfg.sat_tol)
+    heavy = a["w_all"] > cfg.w_min
+    mask = heavy & (a["sat"] <= cfg.sat_tol)
+    low = heavy & ~mask
     res = int(round(sums.shape[-2] ** 0.5))
     uv = a["uv"] if cfg.centroid else jnp.asarray(hbsab.entry_centres(res))
     n = int(cfg.subsamples)
@@ -75,7 +82,8 @@ def samples(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     grid = np.stack(np.meshgrid(off, off), -1).reshape(-1, 2).astype(np.float32)
     sub = jnp.clip(uv[:, None, :] + jnp.asarray(grid), 0.0, 1.0)
     cos_h = hbsab.square_to_hemi(sub)[..., 2]
-    return {"mask": mask, "w": jnp.where(mask, a["w"], 0.0), "v": a["v"], "q": a["q"], "cos_h": cos_h}
+    return {"mask": mask, "low": low, "w": jnp.where(heavy, a["w_all"], 0.0), "v": a["v_low"], "q": a["q"],
+            "cos_h": cos_h}
 
 
 def diffuse_level(v: jnp.ndarray, mask: jnp.ndarray, cfg: FitConfig) -> jnp.ndarray:
@@ -99,7 +107,7 @@ def _lobe_factors(cos_h: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
 
 def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     s = samples(sums, cfg)
-    mask, w, v = s["mask"], s["w"], s["v"]
+    mask, low, w, v = s["mask"], s["low"], s["w"], s["v"]
     free = cfg.diffuse == "fit"
     d0 = diffuse_level(v, mask, cfg) if not free else jnp.float32(0.0)
     q = s["q"] if cfg.bistatic else jnp.ones_like(v)
@@ -120,18 +128,24 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
 
     fixed = jnp.diag(jnp.array([0.0, 0.0, 0.0 if free else 1.0]))
 
+    def weights(m):
+        """Weights (..., E) of the entries that count at model m: the two-sided samples, and the
+        bounds that m falls below (a censored sample above its bound costs nothing)."""
+        return jnp.where(mask | (low & (m < v)), w, 0.0)
+
     def normal_eq(p):
         """J^T W J + fixed (3, 3), J^T W r (3,) and the cost sum W r^2 at p, as one fused reduction."""
         m, J = model(p)
-        r = jnp.where(mask, v - m, 0.0)
+        wa = weights(m)
+        r = v - m
         pairs = [(k, l) for k in range(3) for l in range(k, 3)]
-        got = fused_sums([w * J[k] * J[l] for k, l in pairs] + [w * Jk * r for Jk in J] + [w * r * r])
+        got = fused_sums([wa * J[k] * J[l] for k, l in pairs] + [wa * Jk * r for Jk in J] + [wa * r * r])
         A = jnp.zeros((3, 3)).at[tuple(zip(*pairs))].set(jnp.stack(got[:6]))
         return A + jnp.triu(A, 1).T + fixed, jnp.stack(got[6:9]), got[9]
 
     # A lobe may peak above the highest sample (saturated peaks are masked) but not by
     # orders of magnitude: that would be a spike fitted to a single entry.
-    span = jnp.max(jnp.where(mask, v, -jnp.inf)) - jnp.min(jnp.where(mask, v, jnp.inf))
+    span = jnp.max(jnp.where(mask | low, v, -jnp.inf)) - jnp.min(jnp.where(mask, v, jnp.inf))
     span = jnp.where(jnp.isfinite(span), jnp.maximum(span, 1e-12), 1.0)
 
     def rho_cap(alpha):
@@ -141,9 +155,9 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     # they enter linearly.
     alpha_grid = jnp.asarray(np.geomspace(0.01, 1.5, cfg.grid), jnp.float32)
     f_grid = lobe(alpha_grid[:, None, None]).mean(1) * q
-    vm = jnp.where(mask, v, 0.0)
-    sff, sf, svf = fused_sums([w * f_grid * f_grid, w * f_grid, w * vm * f_grid])
-    sv, s1 = jnp.sum(w * vm), jnp.maximum(jnp.sum(w), 1e-30)
+    w2 = jnp.where(mask, w, 0.0)
+    sff, sf, svf = fused_sums([w2 * f_grid * f_grid, w2 * f_grid, w2 * v * f_grid])
+    sv, s1 = jnp.sum(w2 * v), jnp.maximum(jnp.sum(w2), 1e-30)
     if free:
         det = sff * s1 - sf * sf
         rho_g = jnp.where(det > 0, (svf * s1 - sf * sv) / jnp.where(det > 0, det, 1.0), 0.0)
@@ -152,7 +166,8 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     else:
         rho_g = jnp.clip((svf - d0 * sf) / jnp.maximum(sff, 1e-30), 0.0, rho_cap(alpha_grid))
         d_g = jnp.full_like(rho_g, d0)
-    c_grid = jnp.sum(w * (vm - d_g[:, None] - rho_g[:, None] * f_grid) ** 2 * mask, -1)
+    m_grid = d_g[:, None] + rho_g[:, None] * f_grid
+    c_grid = jnp.sum(weights(m_grid) * (v - m_grid) ** 2, -1)
     k0 = jnp.argmin(c_grid)
     p0 = jnp.stack([alpha_grid[k0], rho_g[k0], d_g[k0]])
 
@@ -173,7 +188,7 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     n = jnp.sum(mask)
     n_par = 3 if free else 2
     cov = jnp.linalg.inv(A) * (c / jnp.maximum(n - n_par, 1))
-    wsum = jnp.maximum(jnp.sum(w), 1e-30)
+    wsum = jnp.maximum(jnp.sum(w2), 1e-30)
     sigma = jnp.sqrt(jnp.maximum(cov[0, 0], 0.0))
     inside = (p[0] > ALPHA_MIN * 1.01) & (p[0] < ALPHA_MAX * 0.99) & (p[1] < rho_cap(p[0]) * 0.99)
     ok = (n >= cfg.min_entries) & (p[1] > 0) & inside & jnp.isfinite(sigma)

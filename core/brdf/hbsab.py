@@ -20,10 +20,12 @@ Three more running sums ride along, each an average with the same weights:
     the centroid of the samples' half vectors in the square, so the fit sees where an
     entry's samples fell rather than the entry's centre;
 
-    WS = sum w over saturated samples
+    WS = sum w over saturated samples,  WSV = sum w v_clip over them
 
-    which are kept out of the average (their true value is unknown, only that it is
-    large) but counted, so that the fit can drop entries whose average they would bias.
+    which are kept out of the average (their true value is unknown) but counted, with
+    the value their clipped reading gives, a lower bound of the true one: the unsaturated
+    samples' average of an entry with clipped ones is biased low (its brightest samples
+    are missing), so the fit reads such an entry as a censored sample (:mod:`.fit`).
 
 A buffer is a float32 array (..., res * res, NCH). Samples whose wi or wo is grazing
 (cos <= min_cos), whose value or directions are not finite, or that are padding, get
@@ -38,8 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-W, WV, WQ, WU, WT, WS = range(6)
-NCH = 6
+W, WV, WQ, WU, WT, WS, WSV = range(7)
+NCH = 7
 
 
 @dataclass(frozen=True)
@@ -131,8 +133,9 @@ def sample_rows(wi: jnp.ndarray, wo: jnp.ndarray, value: jnp.ndarray, valid: jnp
     q = h[:, 2] / jnp.sqrt(jnp.maximum(ci * co, 1e-12))
     w = jnp.where(ok, co, 0.0)
     v = jnp.where(ok, value, 0.0)
+    ws = jnp.where(sat & jnp.isfinite(value), co, 0.0)
     row = jnp.stack([w, w * v, w * jnp.where(ok, q, 0.0), w * uv[:, 0], w * uv[:, 1],
-                     jnp.where(sat, co, 0.0)], -1)
+                     ws, ws * jnp.where(ws > 0, value, 0.0)], -1)
     return texel_of(uv, res), row.astype(jnp.float32)
 
 
@@ -153,7 +156,9 @@ def update(sums: jnp.ndarray, buf: jnp.ndarray, wi: jnp.ndarray, wo: jnp.ndarray
 
 def averages(sums: jnp.ndarray) -> dict[str, jnp.ndarray]:
     """Running averages of buffers (..., E, NCH): ``w``, ``v``, ``q``, ``sat`` (the saturated
-    share of the weight) (..., E), ``uv`` (..., E, 2).
+    share of the weight), ``w_all`` (the weight with the saturated samples), ``v_low`` (the
+    average over all samples, the saturated ones at their clipped value: a lower bound of the
+    entry's true average) (..., E), ``uv`` (..., E, 2).
 
     Entries with no weight read v = 0, q = 1 and uv = the entry centre.
     """
@@ -165,5 +170,7 @@ def averages(sums: jnp.ndarray) -> dict[str, jnp.ndarray]:
     centre = jnp.asarray(entry_centres(res))
     uv = jnp.where(has[..., None], sums[..., WU:WT + 1] * inv[..., None], centre)
     ws = sums[..., WS]
-    sat = ws / jnp.maximum(w + ws, 1e-30)
-    return {"w": w, "v": sums[..., WV] * inv, "q": jnp.where(has, sums[..., WQ] * inv, 1.0), "uv": uv, "sat": sat}
+    w_all = w + ws
+    inv_all = 1.0 / jnp.maximum(w_all, 1e-30)
+    return {"w": w, "v": sums[..., WV] * inv, "q": jnp.where(has, sums[..., WQ] * inv, 1.0), "uv": uv,
+            "sat": ws * inv_all, "w_all": w_all, "v_low": (sums[..., WV] + sums[..., WSV]) * inv_all}
