@@ -110,14 +110,14 @@ def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(RHO_
          "hist": _runs_ms(lambda: hist.add(idx, L / D[idx]), reps), "pass2": {}}  # each (wall, cpu)
     for name in integrators:
         integ = make_integrator(name, office(128), np.float32([0.05, 0.2, 0.5]))
-        sums = RhoSSums.empty(3)
+        sums = RhoSSums.empty(3, n_points)
         for budget in budgets:
             sel = np.random.default_rng(0).permutation(len(idx))[:budget]
             i = idx[sel]
 
             def step():
                 S = _specular(integ, nrm[i], wo[sel], labels[i], budget)
-                sums.add(labels[i], S, L[sel] - D[i] * 0.5)
+                sums.add(labels[i], i, S, L[sel] - D[i] * 0.5)
 
             r["pass2"][(name, budget)] = _runs_ms(step, reps)
     return r

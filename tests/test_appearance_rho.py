@@ -44,15 +44,15 @@ def test_counts_saturate_instead_of_wrapping():
 
 def test_rho_s_recovers_known_value_residual_and_clamps():
     rng = np.random.default_rng(1)
-    s = RhoSSums.empty(3)
+    s = RhoSSums.empty(3, 1002)
     for _ in range(5):
         cl = rng.integers(0, 2, 1000)
         S = rng.uniform(0.1, 2.0, (1000, 3))
         truth = np.where(cl[:, None] == 0, 0.3, 0.12)
         y = S * truth + 0.01 * rng.standard_normal((1000, 3))
-        s.add(cl, S, y)
-    s.add(np.array([2, 2]), np.ones((2, 3)), -np.ones((2, 3)))  # an impossible cluster
-    rho, rms, clamped = s.solve()
+        s.add(cl, np.arange(1000), S, y)
+    s.add(np.array([2, 2]), np.array([1000, 1001]), np.ones((2, 3)), -np.ones((2, 3)))  # an impossible cluster
+    rho, rms, clamped, _ = s.solve("pooled")
     assert np.allclose(rho[0], 0.3, atol=2e-3) and np.allclose(rho[1], 0.12, atol=2e-3)
     assert np.allclose(rms[:2], 0.01, rtol=0.1)
     assert np.all(rho[2] == 0) and clamped.tolist() == [0, 0, 3]
@@ -67,11 +67,47 @@ def test_biweight_keeps_rho_s_off_the_highlights_the_model_cannot_explain():
     y = 0.15 * S * (1 + 0.05 * rng.standard_normal((m, 3)))
     sharp = rng.random(m) < 0.05                        # points of a sharper material, mislabelled
     y[sharp] += rng.uniform(1.0, 3.0, (sharp.sum(), 1))
-    plain = RhoSSums.empty(1)
-    plain.add(np.zeros(m, int), S, y)
-    assert plain.solve()[0][0, 0] > 0.3                 # pulled far up by 5 % of the samples
+    plain = RhoSSums.empty(1, m)
+    plain.add(np.zeros(m, int), np.arange(m), S, y)
+    assert plain.solve("pooled")[0][0, 0] > 0.3                 # pulled far up by 5 % of the samples
     w = biweight(y - 0.2 * S, base + 0.2 * S, 1.0)      # residuals against a first, rough estimate
     assert np.all(w[sharp] == 0) and np.median(w[~sharp]) > 0.9
-    robust = RhoSSums.empty(1)
-    robust.add(np.zeros(m, int), S, y, w)
-    np.testing.assert_allclose(robust.solve()[0][0], 0.15, rtol=0.02)
+    robust = RhoSSums.empty(1, m)
+    robust.add(np.zeros(m, int), np.arange(m), S, y, w)
+    np.testing.assert_allclose(robust.solve("pooled")[0][0], 0.15, rtol=0.02)
+
+
+def test_within_point_rho_s_is_free_of_rho_d_errors():
+    # Broad lobes: S has nearly D's shape, so a small error of rho_d (here +-3 % of D per
+    # point, biased low by 1 %) moves eq. 8's rho_s far; the within-point estimate reads
+    # only how each point's radiance changes with the view.
+    rng = np.random.default_rng(2)
+    n, views, rho_s = 3000, 4, 0.15
+    labels = np.zeros(n, np.int64)
+    D = rng.uniform(0.5, 1.0, (n, 1)) * np.ones((1, 3))
+    rho_d_err = (-0.01 + 0.03 * rng.standard_normal((n, 3))) * 0.4   # rho_d 0.4, misread
+    sums = RhoSSums.empty(1, n)
+    for _ in range(views):
+        S = D * rng.uniform(0.6, 1.4, (n, 1))            # a broad lobe: S varies mildly with the view
+        L = 0.4 * D + rho_s * S + 0.002 * rng.standard_normal((n, 3))
+        sums.add(labels, np.arange(n), S, L - D * (0.4 + rho_d_err))
+    pooled, _, _, used_p = sums.solve("pooled", labels)
+    within, _, _, used_w = sums.solve("within", labels)
+    assert not used_p.any() and used_w.all()
+    assert np.all(np.abs(pooled[0] / rho_s - 1) > 0.02)
+    np.testing.assert_allclose(within[0], rho_s, rtol=0.01)
+    cov, var, multi = sums.within(labels)
+    assert multi.tolist() == [n] and np.all(var > 0)
+
+
+def test_within_needs_points_seen_twice_else_falls_back_to_eq8():
+    sums = RhoSSums.empty(2, 100)
+    S = np.full((100, 3), 0.5)
+    labels = np.repeat([0, 1], 50)
+    sums.add(labels, np.arange(100), S, 0.2 * S)                  # every point once
+    sums.add(labels[:40], np.arange(40), 2 * S[:40], 0.4 * S[:40])  # 40 of cluster 0 twice
+    rho, _, _, used = sums.solve("within", labels)
+    assert used.tolist() == [True, False]
+    np.testing.assert_allclose(rho[:, 0], [0.2, 0.2], rtol=1e-6)
+    with pytest.raises(ValueError, match="estimator"):
+        sums.solve("median", labels)

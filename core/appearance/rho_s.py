@@ -1,9 +1,19 @@
 """rho_s per cluster (paper eq. 7-8): closed-form least squares from running sums.
 
-With rho_d fixed, each sample j of a point i in cluster k gives y = L - D rho_d = S rho_s,
-so per cluster and channel rho_s = sum S y / sum S^2. Only those sums are kept, plus
-sum y^2 and the sample count for the residual, in K * 3 * 3 floats whatever the number
-of frames. rho_s is clamped to the physical range [0, RHO_S_MAX] (a Ward lobe with
+Each sample j of a point i in cluster k gives y = L - D rho_d = S rho_s (D rho_d being
+the pass's fixed diffuse prediction). Two estimates of rho_s per cluster and channel:
+
+- "pooled", the paper's eq. 8: rho_s = sum S y / sum S^2 over the cluster's samples.
+  It trusts rho_d: where S has nearly the shape of D (a broad lobe), a 1 % bias of rho_d
+  becomes about 10 % of rho_s.
+- "within": rho_d left free per point (the joint least squares of eq. 7 with one rho_d
+  per point and one rho_s per cluster, rho_d eliminated): rho_s = sum_i cov_i(S, y) /
+  sum_i var_i(S), from how each point's radiance changes with the view. A per-point
+  constant, so any error of rho_d, cancels; points seen once add nothing.
+
+The sums: per cluster sy, ss, yy and the count (K * 3 * 3 floats), and per point the
+weight, S, y, S y and S^2 sums (N * 15 float64: 12 MB at 100,000 points), whatever the
+number of frames. rho_s is clamped to the physical range [0, RHO_S_MAX] (a Ward lobe with
 rho_s above 1 reflects more than it receives); clamped channels are counted.
 """
 from __future__ import annotations
@@ -13,42 +23,87 @@ from dataclasses import dataclass
 import numpy as np
 
 RHO_S_MAX = 1.0
+ESTIMATORS = ("within", "pooled")
+# "within" needs points seen at least twice: a cluster with fewer takes "pooled".
+MIN_WITHIN_POINTS = 30
 
 
 @dataclass
 class RhoSSums:
-    """sy, ss, yy (K, 3) float64 running sums; count (K,) int64 samples."""
+    """Per cluster sy, ss, yy (K, 3) float64 and count (K,) int64 samples; per point
+    pw, ps, py, psy, pss (N, 3) float64: the sums of w, w S, w y, w S y and w S^2."""
 
     sy: np.ndarray
     ss: np.ndarray
     yy: np.ndarray
     count: np.ndarray
+    pw: np.ndarray
+    ps: np.ndarray
+    py: np.ndarray
+    psy: np.ndarray
+    pss: np.ndarray
 
     @classmethod
-    def empty(cls, k: int) -> "RhoSSums":
-        z = np.zeros((k, 3))
-        return cls(z.copy(), z.copy(), z.copy(), np.zeros(k, np.int64))
+    def empty(cls, k: int, n_points: int) -> "RhoSSums":
+        z, p = np.zeros((k, 3)), np.zeros((n_points, 3))
+        return cls(z.copy(), z.copy(), z.copy(), np.zeros(k, np.int64), p.copy(), p.copy(), p.copy(),
+                   p.copy(), p.copy())
 
-    def add(self, cluster: np.ndarray, S: np.ndarray, y: np.ndarray, w: np.ndarray | None = None) -> None:
-        """cluster (M,) int, S (M, 3) specular integrals, y (M, 3) = L - D rho_d, w (M, 3)
-        optional sample weights in [0, 1] (:func:`biweight`)."""
+    @property
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The sums by field name (a checkpoint's arrays; ``RhoSSums(**arrays)`` restores them)."""
+        return {name: getattr(self, name) for name in self.__dataclass_fields__}
+
+    def add(self, cluster: np.ndarray, points: np.ndarray, S: np.ndarray, y: np.ndarray,
+            w: np.ndarray | None = None) -> None:
+        """cluster (M,) int, points (M,) int their point indices, S (M, 3) specular integrals,
+        y (M, 3) = L - D rho_d, w (M, 3) optional sample weights in [0, 1] (:func:`biweight`)."""
         k = self.count.shape[0]
-        wS = S if w is None else w * S
-        for name, v in (("sy", wS * y), ("ss", wS * S), ("yy", y * y if w is None else w * y * y)):
+        w = np.ones_like(S, np.float64) if w is None else w
+        wS = w * S
+        for name, v in (("sy", wS * y), ("ss", wS * S), ("yy", w * y * y)):
             acc = getattr(self, name)
             for c in range(3):
                 acc[:, c] += np.bincount(cluster, v[:, c], minlength=k)
         self.count += np.bincount(cluster, minlength=k)
+        for name, v in (("pw", w), ("ps", wS), ("py", w * y), ("psy", wS * y), ("pss", wS * S)):
+            np.add.at(getattr(self, name), points, v)
 
-    def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """rho_s (K, 3) float32, rms residual (K,) float32, n_clamped (K,) int32 channels clamped."""
+    def within(self, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The within-point sums per cluster from point labels (N,): cov (K, 3) = sum_i
+        cov_i(S, y), var (K, 3) = sum_i var_i(S) (both times the weights), and the points
+        seen at least twice (K,) int64."""
+        k = self.count.shape[0]
+        inv = np.where(self.pw > 0, 1.0 / np.where(self.pw > 0, self.pw, 1.0), 0.0)
+        cov_i = self.psy - self.ps * self.py * inv
+        var_i = np.maximum(self.pss - self.ps * self.ps * inv, 0.0)
+        cov = np.stack([np.bincount(labels, cov_i[:, c], minlength=k) for c in range(3)], 1)
+        var = np.stack([np.bincount(labels, var_i[:, c], minlength=k) for c in range(3)], 1)
+        multi = np.bincount(labels, (self.pw[:, 0] > 1.0).astype(np.float64), minlength=k).astype(np.int64)
+        return cov, var, multi
+
+    def solve(self, estimator: str = "within", labels: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """rho_s (K, 3) float32, rms residual (K,) float32 (of y - S rho_s over the samples),
+        n_clamped (K,) int32 channels clamped, and within (K,) bool: the clusters whose
+        rho_s is the "within" estimate (the others, with fewer than MIN_WITHIN_POINTS
+        points seen twice, or with estimator "pooled", are eq. 8's)."""
+        if estimator not in ESTIMATORS:
+            raise ValueError(f"rho_s estimator {estimator!r}: must be one of {ESTIMATORS}")
         raw = np.where(self.ss > 0, self.sy / np.where(self.ss > 0, self.ss, 1.0), 0.0)
+        used = np.zeros(len(raw), bool)
+        if estimator == "within":
+            if labels is None:
+                raise ValueError("rho_s estimator 'within' needs the points' cluster labels")
+            cov, var, multi = self.within(labels)
+            used = (multi >= MIN_WITHIN_POINTS) & np.all(var > 0, 1)
+            raw = np.where(used[:, None], cov / np.where(var > 0, var, 1.0), raw)
         rho = np.clip(raw, 0.0, RHO_S_MAX)
         clamped = ((raw < 0) | (raw > RHO_S_MAX)) & (self.ss > 0)
         # sum (y - S rho)^2 from the sums, without the samples.
         sq = np.maximum(self.yy - 2 * rho * self.sy + rho * rho * self.ss, 0.0).sum(1)
         rms = np.sqrt(sq / np.maximum(3 * self.count, 1))
-        return rho.astype(np.float32), rms.astype(np.float32), clamped.sum(1).astype(np.int32)
+        return rho.astype(np.float32), rms.astype(np.float32), clamped.sum(1).astype(np.int32), used
 
 
 def biweight(residual: np.ndarray, predicted: np.ndarray, k: float) -> np.ndarray:

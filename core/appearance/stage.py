@@ -18,6 +18,10 @@ default 1.0: a sample off by the whole prediction counts 0; 0 turns it off). Sha
 highlights of points labelled into a broad-lobe cluster otherwise pull that cluster's
 rho_s up: the worst cluster's error 49 % -> 33 % (three materials), 23 % -> 21 % (Spot).
 
+rho_s is the "within" estimate by default (option ``rho_s_fit``; :mod:`.rho_s`): from how
+each point's radiance changes with the view, with rho_d free per point, so that rho_d's
+bias does not reach it; "pooled" is the paper's eq. 8 with rho_d fixed.
+
 Per frame in pass 2 at most ``rho_s_samples`` (default RHO_S_SAMPLES = 1024) visible points,
 drawn at random with the frame index as seed and shared evenly between the clusters in view
 (``per_cluster_draw``), are evaluated, so the integrator's cost per frame is fixed; eq. 8's
@@ -25,14 +29,14 @@ sums stay unbiased. 1024 instead of 4096 moves rho_s by at most 0.7 points on th
 three-materials and Fig. 7 sessions and keeps the frame near 10 ms. D is evaluated once per
 point.
 
-Options (``Settings.options["albedo"]``): rho_s_samples, refine, percentile (default
+Options (``Settings.options["albedo"]``): rho_s_samples, rho_s_fit, refine, percentile (default
 0.1, the paper's), refine_percentile, robust_k, min_cos (grazing samples rejected, default 0.3), checkpoint_every
 (frames, default 20).
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Generator
 
 import numpy as np
@@ -45,7 +49,7 @@ from ..lighting.white_calib import SATURATED, reference_white
 from ..session import Progress, StageContext
 from ..shading.integrator import make_integrator
 from .rho_d import RhoDHistogram
-from .rho_s import RhoSSums, biweight
+from .rho_s import ESTIMATORS, MIN_WITHIN_POINTS, RhoSSums, biweight
 
 STAGE = "albedo"
 RHO_S_SAMPLES = 1024
@@ -66,6 +70,8 @@ class AlbedoResult:
     n_saturated: int = 0       # samples dropped as saturated
     n_no_reference: int = 0    # samples dropped, frame without marker reference
     n_frames: int = 0
+    # (K,) bool: rho_s is the within-point estimate (else eq. 8's, see :mod:`.rho_s`)
+    rho_s_within: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
 
 def linear_lut(meta: dict) -> np.ndarray:
@@ -145,6 +151,9 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     q = float(opt("percentile", 0.1))
     q_refine = float(opt("refine_percentile", 0.5))
     robust_k = float(opt("robust_k", 1.0))
+    estimator = str(opt("rho_s_fit", "within"))
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"albedo option rho_s_fit={estimator!r}: must be one of {ESTIMATORS}")
     for name, v in (("percentile", q), ("refine_percentile", q_refine)):
         if not 0.0 < v < 1.0:
             raise ValueError(f"albedo option {name}={v}: must be between 0 and 1")
@@ -162,20 +171,23 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     passes = ["rho_d", "rho_s"] + ["rho_d", "rho_s"] * refine
 
     ck = ctx.checkpoint or {}
+    if "sy" in ck and any(name not in ck for name in RhoSSums.__dataclass_fields__):
+        ctx.warn("albedo: the checkpoint predates the per-point rho_s sums; the stage starts again")
+        ck = {}
     state = {"pass": int(ck.get("pass", 0)), "next_frame": int(ck.get("next_frame", 0)),
              "n_saturated": int(ck.get("n_saturated", 0)), "n_no_reference": int(ck.get("n_no_reference", 0)),
              "n_frames": int(ck.get("n_frames", 0)), "done_in_pass": int(ck.get("done_in_pass", 0))}
     hist = RhoDHistogram(ck["counts"], ck["seen"]) if "counts" in ck else RhoDHistogram.empty(n_pts)
-    sums = (RhoSSums(ck["sy"], ck["ss"], ck["yy"], ck["count"]) if "sy" in ck
-            else RhoSSums.empty(len(alpha)))
+    sums = (RhoSSums(**{name: ck[name] for name in RhoSSums.__dataclass_fields__}) if "sy" in ck
+            else RhoSSums.empty(len(alpha), n_pts))
     rho_d = ck.get("rho_d", np.zeros((n_pts, 3), np.float32))
     seen = ck.get("seen_mask", np.zeros(n_pts, bool)).astype(bool)
     rho_s = ck.get("rho_s", np.zeros((len(alpha), 3), np.float32))
 
     def save():
         # Copies: the running arrays keep changing in place after the checkpoint is taken.
-        arrays = {"counts": hist.counts, "seen": hist.seen, "sy": sums.sy, "ss": sums.ss, "yy": sums.yy,
-                  "count": sums.count, "rho_d": rho_d, "seen_mask": seen, "rho_s": rho_s}
+        arrays = {"counts": hist.counts, "seen": hist.seen, **sums.arrays, "rho_d": rho_d, "seen_mask": seen,
+                  "rho_s": rho_s}
         ctx.save_checkpoint({**state, **{k: np.array(v) for k, v in arrays.items()}})
 
     next_preview_t = 0.0
@@ -186,7 +198,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
             if kind == "rho_d":
                 hist = RhoDHistogram.empty(n_pts)
             else:
-                sums = RhoSSums.empty(len(alpha))
+                sums = RhoSSums.empty(len(alpha), n_pts)
         for depth_fr, rgb_fr in paired_with_depth(ctx.source.frames(STAGE, ("depth", "rgb"), state["next_frame"]),
                                                   "rgb"):
             got = frames.samples(depth_fr, rgb_fr)
@@ -213,7 +225,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                         # A rho_s from the pass before says which samples the model cannot explain.
                         prev = rho_s[labels[i]] * S
                         w = biweight(y - prev, D[i] * rho_d[i] + prev, robust_k)
-                    sums.add(labels[i], S, y, w)
+                    sums.add(labels[i], i, S, y, w)
             state["next_frame"] = int(rgb_fr.i) + 1
             state["done_in_pass"] += 1
             frac = (state["pass"] + state["done_in_pass"] / max(n_total, 1)) / len(passes)
@@ -224,7 +236,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                     r, _ = hist.percentile(q_refine if with_spec else q)
                     preview = {"rho_d": r, "colour": np.clip(r * D, 0, None).astype(np.float32)}
                 else:
-                    rs, _, _ = sums.solve()
+                    rs = sums.solve(estimator, labels)[0]
                     preview = {"rho_d": rho_d, "rho_s": rs,
                                "colour": (rho_d * D + rs[labels] * D).astype(np.float32)}
                 next_preview_t = t_preview + (time.monotonic() - t_preview) / PREVIEW_SHARE
@@ -235,13 +247,13 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
         if kind == "rho_d":
             rho_d, seen = hist.percentile(q_refine if with_spec else q)
         else:
-            rho_s, _, _ = sums.solve()
+            rho_s = sums.solve(estimator, labels)[0]
         state["pass"] += 1
         state["next_frame"] = 0
         state["done_in_pass"] = 0
         save()
 
-    rho_s, rms, clamped = sums.solve()
+    rho_s, rms, clamped, within = sums.solve(estimator, labels)
     if state["n_frames"] == 0:
         ctx.warn("albedo: no RGB frame had a tracked pose; rho_d and rho_s are empty")
     unseen = int((~seen).sum())
@@ -251,9 +263,13 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
         ctx.warn(f"albedo: {state['n_no_reference']} samples dropped: their frame showed no white marker")
     if clamped.any():
         ctx.warn(f"albedo: rho_s clamped to [0, 1] in {int(clamped.sum())} cluster channel(s)")
+    few = np.flatnonzero(~within) if estimator == "within" else []
+    if len(few):
+        ctx.warn(f"albedo: cluster(s) {few.tolist()} had fewer than {MIN_WITHIN_POINTS} points seen twice in "
+                 "pass 2: their rho_s is eq. 8's, with rho_d fixed")
     return AlbedoResult(rho_d.astype(np.float32), np.where(seen, hist.seen, 0).astype(np.int32), rho_s,
                         sums.count.copy(), rms, clamped, integ.name, state["n_saturated"],
-                        state["n_no_reference"], state["n_frames"])
+                        state["n_no_reference"], state["n_frames"], within)
 
 
 def per_cluster_draw(labels: np.ndarray, budget: int, priority: np.ndarray) -> np.ndarray:
