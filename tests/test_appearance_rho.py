@@ -111,3 +111,5 @@ def test_within_needs_points_seen_twice_else_falls_back_to_eq8():
     np.testing.assert_allclose(rho[:, 0], [0.2, 0.2], rtol=1e-6)
     with pytest.raises(ValueError, match="estimator"):
         sums.solve("median", labels)
+    with pytest.raises(ValueError, match="twice"):
+        sums.add(labels[:2], np.array([3, 3]), S[:2], S[:2])

@@ -24,6 +24,8 @@ import numpy as np
 
 RHO_S_MAX = 1.0
 ESTIMATORS = ("within", "pooled")
+# Slots of the per-point sums (N, 5, 3): w, w S, w y, w S y, w S^2.
+PW, PS, PY, PSY, PSS = range(5)
 # "within" needs points seen at least twice: a cluster with fewer takes "pooled".
 MIN_WITHIN_POINTS = 30
 
@@ -31,23 +33,18 @@ MIN_WITHIN_POINTS = 30
 @dataclass
 class RhoSSums:
     """Per cluster sy, ss, yy (K, 3) float64 and count (K,) int64 samples; per point
-    pw, ps, py, psy, pss (N, 3) float64: the sums of w, w S, w y, w S y and w S^2."""
+    point_sums (N, 5, 3) float64: the sums of w, w S, w y, w S y and w S^2 (slots PW .. PSS)."""
 
     sy: np.ndarray
     ss: np.ndarray
     yy: np.ndarray
     count: np.ndarray
-    pw: np.ndarray
-    ps: np.ndarray
-    py: np.ndarray
-    psy: np.ndarray
-    pss: np.ndarray
+    point_sums: np.ndarray
 
     @classmethod
     def empty(cls, k: int, n_points: int) -> "RhoSSums":
-        z, p = np.zeros((k, 3)), np.zeros((n_points, 3))
-        return cls(z.copy(), z.copy(), z.copy(), np.zeros(k, np.int64), p.copy(), p.copy(), p.copy(),
-                   p.copy(), p.copy())
+        z = np.zeros((k, 3))
+        return cls(z.copy(), z.copy(), z.copy(), np.zeros(k, np.int64), np.zeros((n_points, 5, 3)))
 
     @property
     def arrays(self) -> dict[str, np.ndarray]:
@@ -56,30 +53,34 @@ class RhoSSums:
 
     def add(self, cluster: np.ndarray, points: np.ndarray, S: np.ndarray, y: np.ndarray,
             w: np.ndarray | None = None) -> None:
-        """cluster (M,) int, points (M,) int their point indices, S (M, 3) specular integrals,
-        y (M, 3) = L - D rho_d, w (M, 3) optional sample weights in [0, 1] (:func:`biweight`)."""
+        """cluster (M,) int, points (M,) int their point indices, each at most once (one
+        frame's samples), S (M, 3) specular integrals, y (M, 3) = L - D rho_d, w (M, 3)
+        optional sample weights in [0, 1] (:func:`biweight`)."""
+        if len(np.unique(points)) != len(points):
+            raise ValueError("RhoSSums.add: a point appears twice in one call; add one frame's samples at a time")
         k = self.count.shape[0]
         w = np.ones_like(S, np.float64) if w is None else w
-        wS = w * S
-        for name, v in (("sy", wS * y), ("ss", wS * S), ("yy", w * y * y)):
+        wS, wy = w * S, w * y
+        for name, v in (("sy", wS * y), ("ss", wS * S), ("yy", wy * y)):
             acc = getattr(self, name)
             for c in range(3):
                 acc[:, c] += np.bincount(cluster, v[:, c], minlength=k)
         self.count += np.bincount(cluster, minlength=k)
-        for name, v in (("pw", w), ("ps", wS), ("py", w * y), ("psy", wS * y), ("pss", wS * S)):
-            np.add.at(getattr(self, name), points, v)
+        self.point_sums[points] += np.stack([w, wS, wy, wS * y, wS * S], 1)
 
     def within(self, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The within-point sums per cluster from point labels (N,): cov (K, 3) = sum_i
         cov_i(S, y), var (K, 3) = sum_i var_i(S) (both times the weights), and the points
-        seen at least twice (K,) int64."""
+        seen at least twice (K,) int64 (whose weights sum to more than one sample's)."""
         k = self.count.shape[0]
-        inv = np.where(self.pw > 0, 1.0 / np.where(self.pw > 0, self.pw, 1.0), 0.0)
-        cov_i = self.psy - self.ps * self.py * inv
-        var_i = np.maximum(self.pss - self.ps * self.ps * inv, 0.0)
+        p = self.point_sums
+        pw = p[:, PW]
+        inv = np.where(pw > 0, 1.0 / np.where(pw > 0, pw, 1.0), 0.0)
+        cov_i = p[:, PSY] - p[:, PS] * p[:, PY] * inv
+        var_i = np.maximum(p[:, PSS] - p[:, PS] * p[:, PS] * inv, 0.0)
         cov = np.stack([np.bincount(labels, cov_i[:, c], minlength=k) for c in range(3)], 1)
         var = np.stack([np.bincount(labels, var_i[:, c], minlength=k) for c in range(3)], 1)
-        multi = np.bincount(labels, (self.pw[:, 0] > 1.0).astype(np.float64), minlength=k).astype(np.int64)
+        multi = np.bincount(labels, (pw[:, 0] > 1.0).astype(np.float64), minlength=k).astype(np.int64)
         return cov, var, multi
 
     def solve(self, estimator: str = "within", labels: np.ndarray | None = None
