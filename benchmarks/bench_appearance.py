@@ -12,6 +12,7 @@ eq. 8 sums). Medians over repeats.
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 import types
 
@@ -157,7 +158,7 @@ def collect(quick: bool) -> list:
     return out
 
 
-def bench_sim(frames: int, integrators: list[str], refine: int, percentile: float) -> None:
+def bench_sim(frames: int, integrators: list[str], refine: int, percentile: float, fits: list[str]) -> None:
     from appfusion.core.simulate.session import VirtualKinect
     from appfusion.core.sphere_map import equirect_to_squares
 
@@ -177,24 +178,24 @@ def bench_sim(frames: int, integrators: list[str], refine: int, percentile: floa
     env = types.SimpleNamespace(env_squares=(equirect_to_squares(vk.environment, 128) / white).astype(np.float32))
     print(f"virtual Kinect three-materials, {len(ids)} albedo frames; ground-truth geometry, labels, alpha")
     print(f"rho_d percentile {percentile}")
-    print("| integrator | refine | points >=5 | rho_d RMSE R | G | B | rho_s rel err per cluster (max over RGB) | s |")
-    print("|---|---|---|---|---|---|---|---|")
-    for name in integrators:
-        for ref in range(refine + 1):
-            ctx = StageContext("albedo", vk, Settings(integrator=name, options={"albedo": {"refine": ref, "percentile": percentile}}),
-                               {"geometry": geo, "reflectance": refl, "environment": env})
-            t = time.perf_counter()
-            g = run_albedo(ctx)
-            try:
-                while True:
-                    next(g)
-            except StopIteration as e:
-                res = e.value
-            m = res.seen_count >= 5
-            rmse = np.sqrt(((res.rho_d[m] - obj["rho_d"][m]) ** 2).mean(0))
-            rel = np.abs(res.rho_s / rs_true - 1).max(1)
-            print(f"| {name} | {ref} | {m.sum()} | {rmse[0]:.4f} | {rmse[1]:.4f} | {rmse[2]:.4f} | "
-                  f"{', '.join(f'{x:.3f}' for x in rel)} | {time.perf_counter() - t:.0f} |", flush=True)
+    print("| integrator | rho_s fit | refine | points >=5 | rho_d RMSE R | G | B | rho_s rel err per cluster (max over RGB) | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, fit, ref in itertools.product(integrators, fits, range(refine + 1)):
+        opts = {"refine": ref, "percentile": percentile, "rho_s_fit": fit}
+        ctx = StageContext("albedo", vk, Settings(integrator=name, options={"albedo": opts}),
+                           {"geometry": geo, "reflectance": refl, "environment": env})
+        t = time.perf_counter()
+        g = run_albedo(ctx)
+        try:
+            while True:
+                next(g)
+        except StopIteration as e:
+            res = e.value
+        m = res.seen_count >= 5
+        rmse = np.sqrt(((res.rho_d[m] - obj["rho_d"][m]) ** 2).mean(0))
+        rel = np.abs(res.rho_s / rs_true - 1).max(1)
+        print(f"| {name} | {fit} | {ref} | {m.sum()} | {rmse[0]:.4f} | {rmse[1]:.4f} | {rmse[2]:.4f} | "
+              f"{', '.join(f'{x:.3f}' for x in rel)} | {time.perf_counter() - t:.0f} |", flush=True)
 
 
 def main() -> None:
@@ -206,10 +207,11 @@ def main() -> None:
     ap.add_argument("--integrators", default="fast,haar,exact")
     ap.add_argument("--refine", type=int, default=1)
     ap.add_argument("--percentile", type=float, default=0.1)
+    ap.add_argument("--rho-s-fit", default="within,pooled", help="the albedo stage's rho_s_fit options to compare")
     args = ap.parse_args()
     bench_frame(args.points, args.reps)
     if args.sim:
-        bench_sim(args.sim_frames, args.integrators.split(","), args.refine, args.percentile)
+        bench_sim(args.sim_frames, args.integrators.split(","), args.refine, args.percentile, args.rho_s_fit.split(","))
 
 
 if __name__ == "__main__":

@@ -22,7 +22,12 @@ from appfusion.appfusion_addon.writers import novel_views as nv  # noqa: E402
 # Measured 2026-12-20 (22.61 / 28.17 / 20.01 dB, was 22.56 / 26.34 / 20.15 before the mesh carried the
 # points' normals): 120 frames, 20k points, 256^2 maps, 128^2 px at 32 spp. (24.91 / 25.99 / 19.93 before
 # session 3's environment and label changes; the full sessions' figures are in docs/accuracy.md.)
-PINNED_VIEWS_DB = (22.6, 28.1, 20.0)
+# Re-pinned 2026-12-21 at 23.17 / 23.55 / 19.01 dB (was 22.51 / 28.16 / 20.09 at c24853c on the same
+# recording), after clipped IR samples became censored samples of the Ward fit: this short session's
+# labels are 0.62 right before and after, and its glossy cluster's alpha went 0.058 -> 0.038 (true 0.05),
+# which costs the second view 4.6 dB. The full sessions gained (docs/accuracy.md, 2026-12-21); eq. 8's
+# rho_s instead of the within-point one gives 22.49 / 23.66 / 20.14 here.
+PINNED_VIEWS_DB = (23.1, 23.5, 19.0)
 MARGIN_DB = 2.0
 
 
