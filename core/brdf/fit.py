@@ -39,8 +39,9 @@ class FitConfig:
     (around the centroid), since its samples spread over the entry (1 = a point model); sat_tol:
     entries where saturated samples hold more than this share of the weight are censored
     samples, a lower bound (the model is penalised only below it), the others two-sided
-    samples of the average with the clipped samples at their clipped value; grid: alphas (0.01 .. 1.5) tried for the start; min_entries:
-    fewer samples than this and the fit is not run; iters: LM iterations."""
+    samples of the average with the clipped samples at their clipped value; grid: alphas
+    (0.01 .. 1.5) tried for the start; min_entries: fewer samples than this and the fit is
+    not run; iters: LM iterations."""
 
     w_min: float = 1.0
     diffuse: str = "min"
@@ -143,8 +144,8 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
         A = jnp.zeros((3, 3)).at[tuple(zip(*pairs))].set(jnp.stack(got[:6]))
         return A + jnp.triu(A, 1).T + fixed, jnp.stack(got[6:9]), got[9]
 
-    # A lobe may peak above the highest sample (saturated peaks are masked) but not by
-    # orders of magnitude: that would be a spike fitted to a single entry.
+    # A lobe may peak above the highest sample or bound (a clipped peak is only bounded) but
+    # not by orders of magnitude: that would be a spike fitted to a single entry.
     span = jnp.max(jnp.where(mask | low, v, -jnp.inf)) - jnp.min(jnp.where(mask, v, jnp.inf))
     span = jnp.where(jnp.isfinite(span), jnp.maximum(span, 1e-12), 1.0)
 
@@ -155,9 +156,9 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     # they enter linearly.
     alpha_grid = jnp.asarray(np.geomspace(0.01, 1.5, cfg.grid), jnp.float32)
     f_grid = lobe(alpha_grid[:, None, None]).mean(1) * q
-    w2 = jnp.where(mask, w, 0.0)
-    sff, sf, svf = fused_sums([w2 * f_grid * f_grid, w2 * f_grid, w2 * v * f_grid])
-    sv, s1 = jnp.sum(w2 * v), jnp.maximum(jnp.sum(w2), 1e-30)
+    w_two = jnp.where(mask, w, 0.0)   # the closed form of the start sees the two-sided samples only
+    sff, sf, svf = fused_sums([w_two * f_grid * f_grid, w_two * f_grid, w_two * v * f_grid])
+    sv, s1 = jnp.sum(w_two * v), jnp.maximum(jnp.sum(w_two), 1e-30)
     if free:
         det = sff * s1 - sf * sf
         rho_g = jnp.where(det > 0, (svf * s1 - sf * sv) / jnp.where(det > 0, det, 1.0), 0.0)
@@ -188,7 +189,7 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     n = jnp.sum(mask)
     n_par = 3 if free else 2
     cov = jnp.linalg.inv(A) * (c / jnp.maximum(n - n_par, 1))
-    wsum = jnp.maximum(jnp.sum(w2), 1e-30)
+    wsum = jnp.maximum(jnp.sum(w_two), 1e-30)
     sigma = jnp.sqrt(jnp.maximum(cov[0, 0], 0.0))
     inside = (p[0] > ALPHA_MIN * 1.01) & (p[0] < ALPHA_MAX * 0.99) & (p[1] < rho_cap(p[0]) * 0.99)
     ok = (n >= cfg.min_entries) & (p[1] > 0) & inside & jnp.isfinite(sigma)
