@@ -134,6 +134,7 @@ def sample_rows(wi: jnp.ndarray, wo: jnp.ndarray, value: jnp.ndarray, valid: jnp
     w = jnp.where(ok, co, 0.0)
     v = jnp.where(ok, value, 0.0)
     ws = jnp.where(sat & jnp.isfinite(value), co, 0.0)
+    # value is masked too, not just weighted by ws = 0: inf * 0 would put a NaN in the buffer.
     row = jnp.stack([w, w * v, w * jnp.where(ok, q, 0.0), w * uv[:, 0], w * uv[:, 1],
                      ws, ws * jnp.where(ws > 0, value, 0.0)], -1)
     return texel_of(uv, res), row.astype(jnp.float32)
