@@ -157,19 +157,27 @@ def test_manual_refinement_refits_without_rescanning():
         reassign(res, [10**7], 0)
 
 
-def _lobe_buffer(alpha, max_deg, min_deg=0.0, rho_d=0.2, rho_s=0.5, noise=0.002, seed=0):
+def _lobe_buffer(alpha, max_deg, min_deg=0.0, rho_d=0.2, rho_s=0.5, noise=0.002, seed=0, clip_deg=0.0, clip_low=0.0):
     """One HBSAB (E, NCH) holding a Ward lobe (+ diffuse level and noise) at the entries whose
-    half vector lies between min_deg and max_deg off the normal."""
+    half vector lies between min_deg and max_deg off the normal. An entry's value is the lobe's
+    mean over it (8 x 8 points), as samples spread over an entry average. Entries within
+    clip_deg of the normal also hold clipped samples (4 % of their weight), and the average of
+    the rest reads clip_low (a share) low: the brightest samples are the ones missing."""
     from appfusion.core.brdf.ward import ward_retro
     rng = np.random.default_rng(seed)
     c = hbsab.entry_centres(RES)
+    fine = np.asarray(ward_retro(jnp.float32(alpha), hbsab.entry_subsamples(jnp.asarray(c), 8, RES))).mean(1)
     h = np.asarray(hbsab.square_to_hemi(jnp.asarray(c)))
     deg = np.degrees(np.arccos(np.clip(h[:, 2], -1, 1)))
-    v = rho_d + rho_s * np.asarray(ward_retro(jnp.float32(alpha), jnp.asarray(h))) + rng.normal(0, noise, len(h))
+    v = rho_d + rho_s * fine + rng.normal(0, noise, len(h))
     w = np.where((deg >= min_deg) & (deg <= max_deg), 10.0, 0.0)
+    clipped = (deg < clip_deg) & (w > 0)
+    v = np.where(clipped, v * (1.0 - clip_low), v)
     out = np.zeros((RES * RES, hbsab.NCH), np.float32)
     out[:, hbsab.W], out[:, hbsab.WV], out[:, hbsab.WQ] = w, w * v, w
     out[:, hbsab.WU], out[:, hbsab.WT] = w * c[:, 0], w * c[:, 1]
+    out[:, hbsab.WS] = np.where(clipped, 0.4, 0.0)
+    out[:, hbsab.WSV] = out[:, hbsab.WS] * v.max()
     return out
 
 
@@ -186,6 +194,36 @@ def test_profile_labels_tell_lobes_apart_from_their_tails():
     # One lobe: every buffer is it, with certainty; an empty buffer has no confidence.
     lab1, conf1 = brdf_cut.profile_labels(np.concatenate([bufs, np.zeros_like(bufs[:1])]), alphas[:1], fc, 2.0)
     assert np.all(lab1 == 0) and np.all(np.isinf(conf1[:3])) and conf1[3] == 0
+
+
+def test_profile_labels_model_an_entry_as_its_average_and_leave_out_clipped_entries():
+    fc = FitConfig(w_min=2.0, bistatic=False)
+    # A lobe as narrow as an entry: point-sampled at the centres, the 15 % broader lobe fits best.
+    a = 0.05
+    lab, _ = brdf_cut.profile_labels(_lobe_buffer(a, 30, noise=0.0)[None], np.array([a / 1.15, a, a * 1.15]), fc, 2.0)
+    assert lab[0] == 1
+    # Near-peak entries whose unclipped rest reads 25 % low: left in, alpha 0.12 reads as 0.14.
+    buf = _lobe_buffer(0.12, 30, noise=0.0, clip_deg=6.0, clip_low=0.25)
+    assert (buf[:, hbsab.WS] > 0).sum() >= 4
+    lab, conf = brdf_cut.profile_labels(buf[None], np.array([0.12, 0.14]), fc, 2.0)
+    assert lab[0] == 0 and conf[0] > 20
+
+
+def test_entry_lobes_average_the_lobe_over_each_entry():
+    res, n = 16, 6
+    got = brdf_cut.entry_lobes(np.log([0.1, 0.4]), np.log([1.0, 2.0]), res, n)
+    assert got.shape == (2, res * res)
+    from appfusion.core.brdf.ward import ward_retro
+    uv = hbsab.entry_centres(res)
+    off = ((np.arange(n) + 0.5) / n - 0.5) / res
+    j = int(np.argmin(((uv - 0.5) ** 2).sum(1)))      # the entry next to the normal
+    pts = np.clip(uv[j] + np.stack(np.meshgrid(off, off), -1).reshape(-1, 2), 0, 1)
+    want = np.asarray(ward_retro(jnp.float32(0.1), hbsab.square_to_hemi(jnp.asarray(pts, jnp.float32)))).mean()
+    assert got[0, j] == pytest.approx(want, rel=1e-4)
+    centre = float(ward_retro(jnp.float32(0.1), hbsab.square_to_hemi(jnp.asarray(uv[j]))))
+    assert got[0, j] < 0.95 * centre        # the peak entry's average is below its centre value
+    want = 2.0 * np.asarray(ward_retro(jnp.float32(0.4), hbsab.square_to_hemi(jnp.asarray(pts, jnp.float32)))).mean()
+    assert got[1, j] == pytest.approx(want, rel=1e-4)   # rho scales the lobe
 
 
 def test_split_units_partition_the_nodes_leaves():

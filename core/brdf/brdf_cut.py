@@ -382,16 +382,19 @@ def fit_clusters(leaf_sums: np.ndarray, leaf_weights: np.ndarray, fit_cfg: FitCo
     return fit_batch(cluster_sums(leaf_sums, leaf_weights, leaf_diffuse), cfg)
 
 
-@partial(jax.jit, static_argnames=("res",))
-def _centre_lobes(log_alpha: jnp.ndarray, log_rho: jnp.ndarray, res: int) -> jnp.ndarray:
-    h = hbsab.square_to_hemi(jnp.asarray(hbsab.entry_centres(res)))
-    return jnp.exp(log_rho)[:, None] * ward_retro(jnp.exp(log_alpha)[:, None], h[None])
+@partial(jax.jit, static_argnames=("res", "subsamples"))
+def _entry_lobes(log_alpha: jnp.ndarray, log_rho: jnp.ndarray, res: int, subsamples: int) -> jnp.ndarray:
+    h = hbsab.entry_subsamples(jnp.asarray(hbsab.entry_centres(res)), subsamples, res)   # (E, s^2, 3)
+    return jnp.exp(log_rho)[:, None] * ward_retro(jnp.exp(log_alpha)[:, None, None], h[None]).mean(-1)
 
 
-def centre_lobes(log_alpha: np.ndarray, log_rho: np.ndarray, res: int) -> np.ndarray:
-    """The HBSAB (K, E) of Ward lobes rho_s f(alpha; h, h) at the entry centres."""
+def entry_lobes(log_alpha: np.ndarray, log_rho: np.ndarray, res: int, subsamples: int) -> np.ndarray:
+    """The HBSAB (K, E) of Ward lobes rho_s f(alpha; h, h), each entry's the mean over a
+    subsamples^2 grid spanning it (as :func:`.fit.samples` models an entry): a lobe about as
+    narrow as an entry, point-sampled at the centres, reads sharper than its entries' averages
+    (alpha 0.05 data then fits a lobe 8 % broader best)."""
     k = len(log_alpha)
-    got = _centre_lobes(kmeans._padk(log_alpha), kmeans._padk(log_rho), res)
+    got = _entry_lobes(kmeans._padk(log_alpha), kmeans._padk(log_rho), res, int(subsamples))
     return np.asarray(got, np.float32)[:k]
 
 
@@ -403,9 +406,14 @@ def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_en
     Returns labels (U,) and confidence (U,): how much worse the second-best lobe fits, in
     units of the best fit's residual variance per entry (a chi-square difference; 0 when
     the samples cannot tell the lobes apart, inf with one lobe). The lobes are taken at the
-    entry centres (``centre_lobes``), so every sum is a (U, E) x (E, K) product: 20x cheaper
+    entry centres (``entry_lobes``), so every sum is a (U, E) x (E, K) product: 20x cheaper
     than at each entry's sample centroid, and the units this labels see lobes' tails, where
     a lobe varies slowly across an entry.
+
+    Entries holding any clipped sample are left out: the average of the rest is low (the
+    brightest samples are missing), and a closed form has no place for a bound. Left in (up to
+    ``sat_tol``), they made lobes read broad: on the saved Fig. 7 session, units near their
+    highlight of true alpha 0.12 took the 0.14 lobe 2.2x as often as their own.
     """
     u, k = len(sums), len(alpha)
     sums = np.asarray(sums, np.float64)
@@ -413,11 +421,11 @@ def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_en
     W = sums[..., hbsab.W]
     inv = np.where(W > 0, 1.0 / np.where(W > 0, W, 1.0), 0.0)
     v = sums[..., hbsab.WV] * inv
-    sat = sums[..., hbsab.WS] / np.maximum(W + sums[..., hbsab.WS], 1e-30)
-    w = np.where((W > w_entry) & (sat <= fit_cfg.sat_tol), W, 0.0)
+    w = np.where((W > w_entry) & (sums[..., hbsab.WS] <= 0), W, 0.0)
     wq = w * (np.where(W > 0, sums[..., hbsab.WQ] * inv, 1.0) if fit_cfg.bistatic else 1.0)
     q = np.where(w > 0, wq / np.where(w > 0, w, 1.0), 1.0)
-    f = centre_lobes(np.log(np.asarray(alpha, np.float32)), np.zeros(k, np.float32), res).astype(np.float64).T
+    f = entry_lobes(np.log(np.asarray(alpha, np.float32)), np.zeros(k, np.float32), res,
+                    fit_cfg.subsamples).astype(np.float64).T
     s1, sv, svv = w.sum(1), (w * v).sum(1), (w * v * v).sum(1)
     sf, sff, sfv = wq @ f, (wq * q) @ (f * f), (wq * v) @ f                       # (U, K)
     det = s1[:, None] * sff - sf * sf
@@ -537,7 +545,8 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
             typical = rel & (off <= cfg.pool_tol)
         # Unreliable nodes: L2 between their diffuse-free HBSAB and each centre's, the
         # centre's HBSAB being its Ward lobe when the features are fits.
-        cb, cm = (centre_lobes(c[:, 0], c[:, 1] / cfg.rho_weight, res), np.ones((k, res * res), np.float32)) \
+        cb, cm = (entry_lobes(c[:, 0], c[:, 1] / cfg.rho_weight, res, fit_cfg.subsamples),
+                  np.ones((k, res * res), np.float32)) \
             if cfg.features == "fit" else (c, m)
         lab_u, dist = kmeans.assign(jnp.asarray(_padded(x, cap)), jnp.asarray(_padded(wx, cap)),
                                     jnp.asarray(cb), jnp.asarray(cm))

@@ -78,11 +78,7 @@ def samples(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     low = heavy & ~mask
     res = int(round(sums.shape[-2] ** 0.5))
     uv = a["uv"] if cfg.centroid else jnp.asarray(hbsab.entry_centres(res))
-    n = int(cfg.subsamples)
-    off = ((np.arange(n) + 0.5) / n - 0.5) / res
-    grid = np.stack(np.meshgrid(off, off), -1).reshape(-1, 2).astype(np.float32)
-    sub = jnp.clip(uv[:, None, :] + jnp.asarray(grid), 0.0, 1.0)
-    cos_h = hbsab.square_to_hemi(sub)[..., 2]
+    cos_h = hbsab.entry_subsamples(uv, int(cfg.subsamples), res)[..., 2]
     return {"mask": mask, "low": low, "w": jnp.where(heavy, a["w_all"], 0.0), "v": a["v_low"], "q": a["q"],
             "cos_h": cos_h}
 

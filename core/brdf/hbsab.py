@@ -94,6 +94,14 @@ def entry_centres(res: int) -> np.ndarray:
     return np.stack([u.ravel(), v.ravel()], -1).astype(np.float32)
 
 
+def entry_subsamples(uv: jnp.ndarray, n: int, res: int) -> jnp.ndarray:
+    """Directions (..., n * n, 3) on an n x n grid spanning one entry around each uv (..., 2):
+    an entry's samples spread over it, so a model of its average value is the mean over them."""
+    off = ((np.arange(n) + 0.5) / n - 0.5) / res
+    grid = np.stack(np.meshgrid(off, off), -1).reshape(-1, 2).astype(np.float32)
+    return square_to_hemi(jnp.clip(uv[..., None, :] + jnp.asarray(grid), 0.0, 1.0))
+
+
 def local_frames(normals: np.ndarray) -> np.ndarray:
     """Right-handed orthonormal frames (N, 3, 3), rows (tangent, bitangent, normal).
 
