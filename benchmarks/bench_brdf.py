@@ -38,7 +38,7 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
 
     from appfusion.core.brdf import brdf_cut, hbsab, synth
     from appfusion.core.brdf.fit import FitConfig, fit, fit_batch
-    from appfusion.core.brdf.fusion import fuse_frame
+    from appfusion.core.brdf.fusion import fuse_frame, padded_length
     from appfusion.core.geometry.registration import project_visible
 
     P, N = synth.sphere_cap(n_points)
@@ -60,9 +60,10 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
         pix = np.stack([seen % 640, seen % 488], 1)
         _ = ir[pix[:, 1], pix[:, 0]]
         m = len(seen)
+        n_pad = padded_length(m, n_points)
         idx_p[:m], cnt_p[:m] = seen, counts
-        valid = np.arange(n_points) < m
-        a = (jnp.asarray(idx_p), jnp.asarray(cnt_p), jnp.asarray(valid))
+        valid = np.arange(n_pad) < m
+        a = (jnp.asarray(idx_p[:n_pad]), jnp.asarray(cnt_p[:n_pad]), jnp.asarray(valid))
         t1 = time.perf_counter()
         sums = fuse_frame(sums, Pj, Fj, Lj, *a, jnp.asarray(cam), jnp.asarray(em), jnp.float32(8.0),
                           jnp.float32(0.9), res=res, min_cos=0.15, bistatic=True)
@@ -126,7 +127,8 @@ def live(n_points: int = 100_000, n_frames: int = 40, res: int = 32) -> None:
     print(f"\nlive: {n_points} points, {r['n_leaves']} leaves / {r['n_nodes']} nodes (min leaf {r['min_leaf']}, "
           f"tree built in {r['tree_s']:.2f} s), HBSAB {res}^2 x {r['channels']} channels, {n_frames} frames, median "
           f"{int(med(r['seen']))} points seen per frame")
-    print(f" per-frame fusion (jitted scatter-add, after compile): median {med(r['fuse_ms']):.2f} ms "
+    print(" per-frame fusion (jitted scatter-add, padded as the stage pads, after compile): "
+          f"median {med(r['fuse_ms']):.2f} ms "
           f"(host gather + padding {med(r['host_ms']):.2f} ms) [target <= 10 ms]")
     print(f" registration project_visible (geometry package): median {med(r['reg_ms']):.1f} ms")
     print(f" cluster refresh, warm-started (after compile): median {med(r['refresh_ms']):.1f} ms "

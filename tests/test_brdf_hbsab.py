@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from appfusion.core import sphere_map
-from appfusion.core.brdf import hbsab
+from appfusion.core.brdf import hbsab, synth
+from appfusion.core.brdf.fusion import fuse_frame, padded_length
 
 
 def test_octahedral_twins_agree_with_sphere_map():
@@ -101,3 +102,34 @@ def test_config_rejects_bad_values():
         hbsab.HbsabConfig(res=2)
     with pytest.raises(ValueError, match="min_cos"):
         hbsab.HbsabConfig(min_cos=1.0)
+
+
+def test_padded_length_steps_up_to_all_points():
+    assert padded_length(0, 100_000) == 25_000          # never an empty shape
+    assert padded_length(1, 100_000) == 25_000
+    assert padded_length(25_000, 100_000) == 25_000
+    assert padded_length(25_001, 100_000) == 50_000
+    assert padded_length(62_791, 100_000) == 75_000
+    assert padded_length(100_000, 100_000) == 100_000
+    assert padded_length(2, 3) == 2 and padded_length(3, 3) == 3   # steps of one point
+    assert len({padded_length(m, 100_000) for m in range(0, 100_001, 97)}) == 4
+    assert padded_length(5, 80, steps=8) == 10
+
+
+def test_a_frame_fused_at_its_padded_length_adds_what_full_padding_adds():
+    P, N = synth.sphere_cap(3000)
+    F = hbsab.local_frames(N)
+    leaf = jnp.asarray((np.arange(len(P)) % 40).astype(np.int32))
+    seen, counts, cam, em = next(synth.ir_frames(P, N, F, np.full(len(P), 0.2, np.float32), 1, seed=2))
+    m = len(seen)
+    assert 0 < m < len(P)
+    out = []
+    for n in (len(P), padded_length(m, len(P))):
+        idx, cnt = np.zeros(n, np.int32), np.zeros(n, np.float32)
+        idx[:m], cnt[:m] = seen, counts
+        out.append(np.asarray(fuse_frame(jnp.asarray(hbsab.empty(40, 16)), jnp.asarray(P), jnp.asarray(F), leaf,
+                                         jnp.asarray(idx), jnp.asarray(cnt), jnp.asarray(np.arange(n) < m),
+                                         jnp.asarray(cam), jnp.asarray(em), jnp.float32(synth.BG),
+                                         jnp.float32(synth.GAMMA), res=16, min_cos=0.15, bistatic=True)))
+    assert out[1].sum() > 0
+    np.testing.assert_array_equal(out[0], out[1])

@@ -20,6 +20,20 @@ import jax.numpy as jnp
 from . import hbsab
 
 
+# Each padded length compiles fuse_frame once (about 1 s at 100k points on 2 cores): four
+# lengths cost at most 3 s more per session than one, and still cut a frame that sees half
+# the points by half.
+PAD_STEPS = 4
+
+
+def padded_length(m: int, n: int, steps: int = PAD_STEPS) -> int:
+    """How many sample slots a frame with m seen points (of n) is padded to: the next of
+    ``steps`` equal steps up to n. Every slot costs the same, seen or not, so this cuts a
+    frame's fusion by about the unseen share."""
+    step = max(1, -(-int(n) // steps))
+    return max(step, min(int(n), -(-int(m) // step) * step))
+
+
 def counts_to_intensity(counts: jnp.ndarray, bg: float, gamma: float) -> jnp.ndarray:
     """Inverse response: (counts - bg)^(1/gamma), sign kept so zero-mean noise stays zero-mean."""
     s = counts - bg

@@ -32,7 +32,7 @@ from ..geometry.registration import project_visible
 from ..session import Progress, StageContext
 from . import brdf_cut, hbsab
 from .fit import ALPHA_MAX, ALPHA_MIN, FitConfig
-from .fusion import fuse_frame
+from .fusion import fuse_frame, padded_length
 
 STAGE = "reflectance"
 DEFAULT_GAMMA = 0.9
@@ -202,12 +202,14 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                                        min_cos=opt.min_cos)
             c = ir[pix[:, 1], pix[:, 0]].astype(np.float32)
             m = len(idx)
+            n_pad = padded_length(m, n_pts)
             idx_p[:m], cnt_p[:m], val_p[:m] = idx, c, True
-            val_p[m:] = False
+            val_p[m:n_pad] = False
             coverage[idx] += 1         # idx is unique
             emitter = T[:3, :3] @ e_depth + T[:3, 3]
-            leaf_sums = fuse_frame(leaf_sums, pts_j, frames_j, leaf_j, jnp.asarray(idx_p), jnp.asarray(cnt_p),
-                                   jnp.asarray(val_p), jnp.asarray(T[:3, 3], jnp.float32),
+            leaf_sums = fuse_frame(leaf_sums, pts_j, frames_j, leaf_j, jnp.asarray(idx_p[:n_pad]),
+                                   jnp.asarray(cnt_p[:n_pad]), jnp.asarray(val_p[:n_pad]),
+                                   jnp.asarray(T[:3, 3], jnp.float32),
                                    jnp.asarray(emitter, jnp.float32), jnp.float32(bg), jnp.float32(gamma),
                                    res=opt.res, min_cos=opt.min_cos, bistatic=opt.bistatic, saturation=SATURATED)
             n_frames += 1
