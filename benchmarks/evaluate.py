@@ -32,6 +32,8 @@ TARGETS = {
     "sim51_alpha_err_max_paper": ("<=", 0.0026),
     "sim51_alpha_err_max_bistatic": ("<=", 0.001),
 }
+# Figures shown without a target: what the capture let the IR samples tell apart.
+DIAGNOSTICS = ("near_highlight_share", "label_accuracy_near_highlight")
 PRESET_TARGETS = {
     "fig7-ball": {"label_accuracy": (">=", 0.80), "alpha_rel_err_max": ("<=", 0.15)},
 }
@@ -141,16 +143,18 @@ def check(preset: str, figures: dict) -> list[str]:
 
 
 def format_rows(results: dict) -> str:
-    lines = [f"{'preset':18s} {'figure':24s} {'value':>10s}  target"]
+    lines = [f"{'preset':18s} {'figure':30s} {'value':>10s}  target"]
     for preset, figs in results.items():
         for key, val in figs.items():
             t = _target(preset, key)
             if isinstance(val, (int, float)) and t is not None:
                 op, tgt = t
                 ok = (val <= tgt) if op == "<=" else (val >= tgt)
-                lines.append(f"{preset:18s} {key:24s} {val:10.4g}  {op} {tgt} {'ok' if ok else 'MISSED'}")
+                lines.append(f"{preset:18s} {key:30s} {val:10.4g}  {op} {tgt} {'ok' if ok else 'MISSED'}")
+            elif key in DIAGNOSTICS and isinstance(val, (int, float)):
+                lines.append(f"{preset:18s} {key:30s} {val:10.4g}  (diagnostic)")
             elif key == "missing_stages" and val:
-                lines.append(f"{preset:18s} {'missing stages':24s} {', '.join(val)}")
+                lines.append(f"{preset:18s} {'missing stages':30s} {', '.join(val)}")
     return "\n".join(lines)
 
 

@@ -133,3 +133,18 @@ def test_a_frame_fused_at_its_padded_length_adds_what_full_padding_adds():
                                          jnp.float32(synth.GAMMA), res=16, min_cos=0.15, bistatic=True)))
     assert out[1].sum() > 0
     np.testing.assert_array_equal(out[0], out[1])
+
+
+def test_closest_half_angle_counts_heavy_entries_saturated_ones_too():
+    res = 16
+    h = np.asarray(hbsab.square_to_hemi(jnp.asarray(hbsab.entry_centres(res))))
+    deg = np.degrees(np.arccos(np.clip(h[:, 2], -1, 1)))
+    near, far = int(np.argmin(deg)), int(np.argmin(np.abs(deg - 30)))
+    sums = np.zeros((4, res * res, hbsab.NCH), np.float32)
+    sums[0, far, hbsab.W] = 5.0                       # only the tail
+    sums[1, far, hbsab.W] = sums[1, near, hbsab.W] = 5.0
+    sums[2, near, hbsab.WS] = 5.0                     # the core, every sample clipped
+    sums[3, near, hbsab.W] = 1.0                      # too light to count
+    got = hbsab.closest_half_angle_deg(sums, 2.0)
+    np.testing.assert_allclose(got, [deg[far], deg[near], deg[near], 90.0], atol=1e-4)
+    assert deg[near] < 5 and abs(deg[far] - 30) < 3

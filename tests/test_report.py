@@ -57,3 +57,19 @@ def test_truth_at_the_points_is_read_as_the_simulator_renders_it():
     np.testing.assert_allclose(report.surface_values(pts, V, F, rho, blend=True)[:, 0], [0.3, 0.7, 0.45], atol=1e-6)
     # Labels come from the nearest corner of the triangle under the point, never blended.
     np.testing.assert_array_equal(report.surface_values(pts, V, F, label, blend=False), [0, 1, 0])
+
+
+def test_near_highlight_labels_use_the_all_points_matching():
+    from appfusion.core.brdf import hbsab
+    res = 8
+    sums = np.zeros((2, res * res, hbsab.NCH), np.float32)
+    centre = int(np.argmin(((hbsab.entry_centres(res) - 0.5) ** 2).sum(1)))
+    sums[0, centre, hbsab.W] = 10.0      # leaf 0 saw its highlight's core, leaf 1 nothing
+    truth = np.array([0, 0, 1, 1, 1, 0])
+    refl = types.SimpleNamespace(leaf_sums=sums, leaf_of_point=np.array([0, 0, 0, 1, 1, 1]),
+                                 labels=np.array([1, 1, 1, 0, 0, 0]), alpha=np.array([0.1, 0.3]), w_min=2.0)
+    fig = report._near_highlight_labels(refl, truth, {0: 1, 1: 0})
+    assert fig["near_highlight_share"] == 0.5
+    assert abs(fig["label_accuracy_near_highlight"] - 2 / 3) < 1e-12   # points 0, 1 right, 2 wrong
+    assert report._near_highlight_labels(types.SimpleNamespace(leaf_sums=np.zeros(0), leaf_of_point=np.zeros(0)),
+                                         truth, {}) == {}

@@ -183,3 +183,15 @@ def averages(sums: jnp.ndarray) -> dict[str, jnp.ndarray]:
     inv_all = 1.0 / jnp.maximum(w_all, 1e-30)
     return {"w": w, "v": sums[..., WV] * inv, "q": jnp.where(has, sums[..., WQ] * inv, 1.0), "uv": uv,
             "sat": ws * inv_all, "w_all": w_all, "v_low": (sums[..., WV] + sums[..., WSV]) * inv_all}
+
+
+def closest_half_angle_deg(sums: np.ndarray, w_min: float) -> np.ndarray:
+    """Per buffer (..., E, NCH): the smallest angle between the normal and an entry's centre
+    among entries holding more than w_min weight (saturated samples included), in degrees
+    (...,); 90 where no entry does. Below about 10 degrees a buffer has seen its highlight's
+    core; far above it the samples hold the lobe's tail or nothing of it."""
+    res = int(round(sums.shape[-2] ** 0.5))
+    deg = np.degrees(np.arccos(np.clip(np.asarray(square_to_hemi(jnp.asarray(entry_centres(res))))[:, 2], -1, 1)))
+    heavy = (np.asarray(sums)[..., W] + np.asarray(sums)[..., WS]) > w_min
+    return np.where(heavy, deg.astype(np.float32), np.float32(90.0)).min(-1)
+
