@@ -17,6 +17,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from hypothesis import given, strategies as st
 
 from appfusion.benchmarks.fuzz_long import fuzz_settings, tried
@@ -246,3 +247,30 @@ def test_fuzz_groundtruth_files(data, name):
     except ValueError as e:   # RecordingError is a ValueError
         assert name in str(e), str(e)
     shutil.rmtree(rec.parent, ignore_errors=True)
+
+
+def _patched_zip_members(data: bytes, flags: int = 0, method: int | None = None) -> bytes:
+    """A zip with every member's central-directory header given extra flag bits and, if
+    given, another compression method (the local headers stay: zipfile trusts the directory)."""
+    b = bytearray(data)
+    at = b.find(b"PK\x01\x02")
+    while at >= 0:
+        b[at + 8:at + 10] = (int.from_bytes(b[at + 8:at + 10], "little") | flags).to_bytes(2, "little")
+        if method is not None:
+            b[at + 10:at + 12] = method.to_bytes(2, "little")
+        at = b.find(b"PK\x01\x02", at + 4)
+    return bytes(b)
+
+
+def test_groundtruth_npz_with_unreadable_members_is_reported_by_file():
+    # What the fuzz test once drew: members marked encrypted (RuntimeError from zipfile),
+    # strongly encrypted or patched (NotImplementedError), or in an unknown or mismatched method.
+    for flags, method in ((0x1, None), (0x40, None), (0x20, None), (0, 99), (0, 14)):
+        rec = fresh_copy()
+        p = rec / "groundtruth" / "object.npz"
+        p.write_bytes(_patched_zip_members(p.read_bytes(), flags, method))
+        problems = validate_recording(rec, groundtruth=True)
+        assert any("object.npz" in q and "not a readable npz" in q for q in problems), (flags, method, problems)
+        with pytest.raises(RecordingError, match="object.npz"):
+            _ = RecordingSource(rec).groundtruth.object
+        shutil.rmtree(rec.parent, ignore_errors=True)

@@ -7,6 +7,7 @@ reports them all. Run as ``python -m appfusion.core.recording.validate REC [--gr
 from __future__ import annotations
 
 import json
+import lzma
 import math
 import sys
 import zipfile
@@ -25,8 +26,11 @@ RGB_ENCODINGS = ("bayer-grbg", "rgb")
 TRANSFERS = ("linear", "srgb")
 DISPARITY_MAX = 2047
 GROUNDTRUTH_REQUIRED = ("poses.jsonl", "object.npz", "materials.json")
-# What np.load raises on a damaged npz (zip members are read lazily, so also while indexing).
-NPZ_ERRORS = (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+# What np.load raises on a damaged npz (zip members are read lazily, so also while indexing);
+# a flipped bit in a member's header can name an unsupported method or flag (zipfile raises
+# NotImplementedError), an encrypted member (RuntimeError) or LZMA data (LZMAError).
+NPZ_ERRORS = (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error, NotImplementedError,
+              RuntimeError, lzma.LZMAError)
 OBJECT_KEYS = ("vertices", "faces", "rho_d", "rho_s", "alpha", "cluster")
 
 
