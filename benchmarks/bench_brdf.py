@@ -30,10 +30,17 @@ def table51(quick: bool) -> None:
           f"bistatic {100 * max(r['err_bistatic'] for r in rows):.3f}%")
 
 
+REFRESH_EVERY = 4   # frames fused between two timed refreshes
+
+
 def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_refresh: int = 6,
                  n_fit: int = 5) -> dict:
     """Milliseconds per frame of fusion (frames 4..) and host work, per warm refresh (3..),
-    per Ward fit of one buffer and of 256 batched, and the buffers' memory in MB."""
+    per Ward fit of one buffer and of 256 batched, and the buffers' memory in MB.
+
+    The refreshes come every REFRESH_EVERY frames over the last frames, as the stage's do
+    while it fuses, so each sees buffers (and a cut) that have changed since the last one;
+    n_frames must leave room for them."""
     import jax.numpy as jnp
 
     from appfusion.core.brdf import brdf_cut, hbsab, synth
@@ -54,7 +61,14 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
     cnt_p = np.zeros(n_points, np.float32)
     fuse_ms, host_ms, seen_n = [], [], []
     ir = np.random.default_rng(0).integers(0, 1024, (488, 640)).astype(np.uint16)
-    for seen, counts, cam, em in synth.ir_frames(P, N, F, alpha, n_frames, seed=1):
+    refresh_at = {n_frames - REFRESH_EVERY * j for j in range(n_refresh)}
+    if min(refresh_at) < 1:
+        raise ValueError(f"measure_live: {n_frames} frames leave no room for {n_refresh} refreshes "
+                         f"{REFRESH_EVERY} frames apart")
+    fc = FitConfig(w_min=2.0, diffuse="fit", bistatic=True)
+    prev = None
+    ref, ref_cpu = [], []
+    for i, (seen, counts, cam, em) in enumerate(synth.ir_frames(P, N, F, alpha, n_frames, seed=1), 1):
         t0 = time.perf_counter()
         # what the stage does on the host per frame: gather counts at pixels, pad
         pix = np.stack([seen % 640, seen % 488], 1)
@@ -72,6 +86,12 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
         host_ms.append((t1 - t0) * 1e3)
         fuse_ms.append((t2 - t1) * 1e3)
         seen_n.append(m)
+        if i in refresh_at:
+            t0, c0 = time.perf_counter(), time.process_time()
+            prev = brdf_cut.refresh(tree, np.asarray(sums), 4, cfg, fc, prev=prev, restart=prev is None)
+            ref.append((time.perf_counter() - t0) * 1e3)
+            # the process's CPU time, all threads: it moves less with a shared machine's load
+            ref_cpu.append((time.process_time() - c0) * 1e3)
     # registration of one frame (geometry.registration, another package) for scale
     K = np.array([[580.0, 0, 319.5], [0, 580.0, 243.5], [0, 0, 1]])
     T = np.eye(4)
@@ -84,15 +104,6 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
         reg.append((time.perf_counter() - t0) * 1e3)
 
     leaf_sums = np.asarray(sums)
-    fc = FitConfig(w_min=2.0, diffuse="fit", bistatic=True)
-    prev = None
-    ref, ref_cpu = [], []
-    for i in range(n_refresh):
-        t0, c0 = time.perf_counter(), time.process_time()
-        prev = brdf_cut.refresh(tree, leaf_sums, 4, cfg, fc, prev=prev, restart=(i == 0))
-        ref.append((time.perf_counter() - t0) * 1e3)
-        # the process's CPU time, all threads: it moves less with a shared machine's load
-        ref_cpu.append((time.process_time() - c0) * 1e3)
     t0 = time.perf_counter()
     brdf_cut.refresh(tree, leaf_sums, 4, cfg, fc, restart=True)
     fresh = (time.perf_counter() - t0) * 1e3
@@ -131,7 +142,8 @@ def live(n_points: int = 100_000, n_frames: int = 40, res: int = 32) -> None:
           f"median {med(r['fuse_ms']):.2f} ms "
           f"(host gather + padding {med(r['host_ms']):.2f} ms) [target <= 10 ms]")
     print(f" registration project_visible (geometry package): median {med(r['reg_ms']):.1f} ms")
-    print(f" cluster refresh, warm-started (after compile): median {med(r['refresh_ms']):.1f} ms "
+    print(f" cluster refresh, warm-started, every {REFRESH_EVERY} frames while fusing (after compile): "
+          f"median {med(r['refresh_ms']):.1f} ms "
           f"({med(r['refresh_cpu_ms']):.1f} ms CPU); "
           f"fresh k-means++ with {r['restarts']} restarts {r['fresh_ms']:.1f} ms; cut {r['cut']} nodes, "
           f"{r['reliable']} reliable [target <= 100 ms]")
@@ -144,7 +156,7 @@ def live(n_points: int = 100_000, n_frames: int = 40, res: int = 32) -> None:
 def collect(quick: bool) -> list:
     from appfusion.benchmarks.common import Metric
 
-    r = measure_live(n_frames=12 if quick else 40, n_refresh=3 if quick else 6, n_fit=2 if quick else 5)
+    r = measure_live(n_frames=24 if quick else 40, n_refresh=5 if quick else 6, n_fit=2 if quick else 5)
     note = (f"quick: {len(r['fuse_ms'])} frames, {len(r['refresh_ms'])} refreshes" if quick else "") \
         + f"; {r['n_points']} points, {r['n_leaves']} leaves, HBSAB {r['res']}^2"
     M = lambda name, v, **kw: Metric(name, float(np.median(v)), "ms", min=min(v), max=max(v), runs=len(v),  # noqa: E731

@@ -130,6 +130,34 @@ def test_refresh_clusters_and_fits_synthetic_scan():
     assert few.k < 16 and any("instead of 16" in m for m in few.messages)
 
 
+def test_node_fits_refit_from_an_earlier_solution():
+    tree, sums, truth, cfg = _scanned()
+    fc = FitConfig(w_min=2.0, diffuse="fit", bistatic=True)
+    _, half, _, _ = _scanned(n_frames=30)
+    early = brdf_cut.refresh(tree, half, 2, cfg, fc, restart=True)
+    cl = brdf_cut.refresh(tree, sums, 2, cfg, fc, restart=True)
+    rel = np.isfinite(cl.cut_fit[:, 0])
+    nodes = cl.cut[rel]
+    cut_sums = brdf_cut.range_sums(sums, tree.leaf_lo[nodes], tree.leaf_hi[nodes])
+    cold = brdf_cut.node_fits(cut_sums, fc)
+    # Started from the 30-frame fits (of the node itself, or of the node of the earlier cut
+    # that held its first leaf), five steps land where the cold fit does.
+    start = brdf_cut._previous_fits(tree, early, nodes)
+    assert np.isfinite(start[:, 0]).mean() > 0.5
+    warm = brdf_cut.node_fits(cut_sums, fc, start)
+    both = cold["ok"] & warm["ok"]
+    assert both.mean() > 0.9
+    np.testing.assert_allclose(warm["alpha"][both], cold["alpha"][both], rtol=0.02)
+    # Rows without a start (NaN) are fitted cold, as with no start at all.
+    none = brdf_cut.node_fits(cut_sums, fc, np.full((len(nodes), 3), np.nan, np.float32))
+    np.testing.assert_array_equal(none["alpha"], cold["alpha"])
+    # A refresh with an earlier clustering starts from its fits, unless told to restart.
+    again = brdf_cut.refresh(tree, sums, 2, cfg, fc, prev=early)
+    np.testing.assert_allclose(np.sort(again.alpha), np.sort(cl.alpha), rtol=0.03)
+    fresh = brdf_cut.refresh(tree, sums, 2, cfg, fc, prev=early, restart=True)
+    np.testing.assert_array_equal(fresh.cut_fit, cl.cut_fit)
+
+
 def test_unscanned_object_says_where_to_scan():
     P, N = _sphere(500)
     tree = brdf_cut.build_tree(P, N, brdf_cut.CutConfig(min_leaf=16))

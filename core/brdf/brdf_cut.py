@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import hbsab, kmeans
-from .fit import FitConfig, diffuse_level, fit_batch, fit_many
+from .fit import FitConfig, diffuse_level, fit_batch, fit_many, fit_many_from
 from .ward import ward_retro
 
 
@@ -251,7 +251,8 @@ class Clusters:
     holds); centres, centre_mask (k, F) the k-means centres; cut (C,) node ids and
     cut_reliable (C,) bool; leaf_diffuse (L,) the diffuse level taken out of each leaf
     before pooling (None: not taken out); leaf_pool (L,) the weight each leaf's buffer has
-    in its cluster's fit; messages for the user.
+    in its cluster's fit; cut_fit (C, 3) each cut node's quick fit (alpha, rho_s, diffuse),
+    NaN where it has none, which the next refresh starts from; messages for the user.
     """
 
     labels: np.ndarray
@@ -270,6 +271,7 @@ class Clusters:
     cut_reliable: np.ndarray
     leaf_diffuse: np.ndarray | None = None
     leaf_pool: np.ndarray | None = None
+    cut_fit: np.ndarray | None = None
     messages: list[str] = field(default_factory=list)
 
 
@@ -287,21 +289,41 @@ def _pad(n: int) -> int:
 
 
 NODE_CHUNK = 16
+WARM_ITERS = 5   # LM steps of a node refit from its last solution (a cold fit: a grid of 24, then 15)
 
 
-def node_fits(sums: np.ndarray, fit_cfg: FitConfig) -> dict[str, np.ndarray]:
+def node_fits(sums: np.ndarray, fit_cfg: FitConfig, start: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Each buffer's own quick Ward fit (2x2 subsamples, fewer iterations), in fixed chunks so
-    that a growing cut never recompiles. sums (n, E, NCH) -> arrays (n,)."""
+    that a growing cut never recompiles. sums (n, E, NCH) -> arrays (n,).
+
+    start (n, 3): (alpha, rho_s, diffuse) of an earlier fit of the same node, NaN where there
+    is none. Those rows skip the start grid and take WARM_ITERS steps from it: between two
+    refreshes a node's buffer gains a second of samples, and its fit moves little.
+    """
     cfg = FitConfig(**{**fit_cfg.__dict__, "subsamples": 2, "iters": 15, "grid": 24, "min_entries": 8})
+    warm_cfg = FitConfig(**{**cfg.__dict__, "iters": WARM_ITERS})
     n = len(sums)
-    out: dict[str, list] = {}
-    for s0 in range(0, n, NODE_CHUNK):
-        chunk = np.zeros((NODE_CHUNK,) + sums.shape[1:], np.float32)
-        chunk[: min(NODE_CHUNK, n - s0)] = sums[s0:s0 + NODE_CHUNK]
-        r = fit_many(jnp.asarray(chunk), cfg)
-        for k, v in r.items():
-            out.setdefault(k, []).append(np.asarray(v)[: min(NODE_CHUNK, n - s0)])
-    return {k: np.concatenate(v) for k, v in out.items()}
+    warm = np.zeros(n, bool) if start is None else np.all(np.isfinite(start), 1)
+    parts = []
+    for rows, fit_rows in ((np.flatnonzero(~warm), lambda c, st: fit_many(c, cfg)),
+                           (np.flatnonzero(warm), lambda c, st: fit_many_from(c, st, warm_cfg))):
+        for s0 in range(0, len(rows), NODE_CHUNK):
+            r_ = rows[s0:s0 + NODE_CHUNK]
+            chunk = np.zeros((NODE_CHUNK,) + sums.shape[1:], np.float32)
+            chunk[:len(r_)] = sums[r_]
+            st = np.zeros((NODE_CHUNK, 3), np.float32)
+            if start is not None:
+                st[:len(r_)] = np.nan_to_num(start[r_])
+            # Read back after the loop: jax dispatches asynchronously, so the next chunk is
+            # assembled while this one is fitted.
+            parts.append((r_, fit_rows(jnp.asarray(chunk), jnp.asarray(st))))
+    if not parts:
+        raise ValueError("node_fits: no buffers to fit")
+    out = {k: np.zeros(n, v.dtype) for k, v in parts[0][1].items()}
+    for r_, got in parts:
+        for k, v in got.items():
+            out[k][r_] = np.asarray(v)[:len(r_)]
+    return out
 
 
 def _padded(a: np.ndarray, cap: int) -> np.ndarray:
@@ -482,12 +504,25 @@ def _match(prev: np.ndarray, new: np.ndarray, k: int, weight: np.ndarray) -> np.
     return perm
 
 
+def _previous_fits(tree: CutTree, prev: Clusters | None, nodes: np.ndarray) -> np.ndarray | None:
+    """Starts (n, 3) for the quick fits of nodes (n,): the fit ``prev`` holds for the node of
+    its cut that holds each node's first leaf (the node itself, its ancestor before the cut
+    was refined, or a part of it), NaN where that one has none. Cuts partition the leaves in
+    leaf order, so that node is found by bisection."""
+    if prev is None or prev.cut_fit is None or not len(prev.cut):
+        return None
+    pos = np.searchsorted(tree.leaf_lo[prev.cut], tree.leaf_lo[nodes], side="right") - 1
+    return prev.cut_fit[np.clip(pos, 0, len(prev.cut) - 1)].astype(np.float32)
+
+
 def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig = CutConfig(),
             fit_cfg: FitConfig = FitConfig(), prev: Clusters | None = None, restart: bool = False) -> Clusters:
     """Cut, cluster and fit from the leaves' buffers (L, E, NCH).
 
-    Warm-starts k-means from ``prev``'s centres when it has the same k (unless
-    ``restart``) and keeps its label colours where the clusters overlap.
+    Warm-starts k-means from ``prev``'s centres when it has the same k, and the quick fits
+    of the nodes that were in its cut from theirs (unless ``restart``: then every fit starts
+    cold, so the result depends on the buffers alone), and keeps its label colours where
+    the clusters overlap.
     """
     messages: list[str] = []
     res = int(round(leaf_sums.shape[1] ** 0.5))
@@ -502,9 +537,12 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     nf = {"alpha": np.zeros(n_cut, np.float32), "rho_s": np.zeros(n_cut, np.float32),
           "diffuse": np.zeros(n_cut, np.float32), "ok": np.zeros(n_cut, bool)}
     if len(rel0):
-        part = node_fits(cut_sums[rel0], fit_cfg)
+        part = node_fits(cut_sums[rel0], fit_cfg, None if restart else _previous_fits(tree, prev, cut[rel0]))
         for key in nf:
             nf[key][rel0] = part[key]
+    cut_fit = np.full((n_cut, 3), np.nan, np.float32)
+    ok0 = nf["ok"].astype(bool)
+    cut_fit[ok0] = np.stack([nf["alpha"], nf["rho_s"], nf["diffuse"]], 1)[ok0]
     diffuse = node_diffuse(cut_sums, nf, cfg, fit_cfg)
     x, wx = spec_buffers(cut_sums, diffuse, cfg, fit_cfg)
     rel = reliable[cut] & (nf["ok"].astype(bool) if cfg.features == "fit" else True)
@@ -609,4 +647,4 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
                     rms=r["rms"].astype(np.float32), rho_s=r["rho_s"].astype(np.float32),
                     diffuse=r["diffuse"].astype(np.float32), n_samples=r["n_samples"].astype(np.int64),
                     ok=ok, centres=c, centre_mask=m, cut=cut.astype(np.int32), cut_reliable=rel,
-                    leaf_diffuse=leaf_diffuse, leaf_pool=leaf_pool, messages=messages)
+                    leaf_diffuse=leaf_diffuse, leaf_pool=leaf_pool, cut_fit=cut_fit, messages=messages)

@@ -102,7 +102,7 @@ def _lobe_factors(cos_h: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     return jnp.maximum(1.0 - c2, 0.0) / c2, 1.0 / (4.0 * jnp.pi * jnp.sqrt(jnp.maximum(cos_h * cos_h, _EPS)))
 
 
-def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
+def _fit_one(sums: jnp.ndarray, cfg: FitConfig, start: jnp.ndarray | None = None) -> dict[str, jnp.ndarray]:
     s = samples(sums, cfg)
     mask, low, w, v = s["mask"], s["low"], s["w"], s["v"]
     free = cfg.diffuse == "fit"
@@ -148,25 +148,30 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig) -> dict[str, jnp.ndarray]:
     def rho_cap(alpha):
         return PEAK_CAP * span * 4.0 * jnp.pi * alpha * alpha
 
-    # Start from the best of a grid in alpha, rho_s (and a free diffuse) in closed form:
-    # they enter linearly.
-    alpha_grid = jnp.asarray(np.geomspace(0.01, 1.5, cfg.grid), jnp.float32)
-    f_grid = lobe(alpha_grid[:, None, None]).mean(1) * q
     w_two = jnp.where(mask, w, 0.0)   # the closed form of the start sees the two-sided samples only
-    sff, sf, svf = fused_sums([w_two * f_grid * f_grid, w_two * f_grid, w_two * v * f_grid])
-    sv, s1 = jnp.sum(w_two * v), jnp.maximum(jnp.sum(w_two), 1e-30)
-    if free:
-        det = sff * s1 - sf * sf
-        rho_g = jnp.where(det > 0, (svf * s1 - sf * sv) / jnp.where(det > 0, det, 1.0), 0.0)
-        rho_g = jnp.clip(rho_g, 0.0, rho_cap(alpha_grid))
-        d_g = (sv - rho_g * sf) / s1
+    if start is None:
+        # Start from the best of a grid in alpha, rho_s (and a free diffuse) in closed form:
+        # they enter linearly.
+        alpha_grid = jnp.asarray(np.geomspace(0.01, 1.5, cfg.grid), jnp.float32)
+        f_grid = lobe(alpha_grid[:, None, None]).mean(1) * q
+        sff, sf, svf = fused_sums([w_two * f_grid * f_grid, w_two * f_grid, w_two * v * f_grid])
+        sv, s1 = jnp.sum(w_two * v), jnp.maximum(jnp.sum(w_two), 1e-30)
+        if free:
+            det = sff * s1 - sf * sf
+            rho_g = jnp.where(det > 0, (svf * s1 - sf * sv) / jnp.where(det > 0, det, 1.0), 0.0)
+            rho_g = jnp.clip(rho_g, 0.0, rho_cap(alpha_grid))
+            d_g = (sv - rho_g * sf) / s1
+        else:
+            rho_g = jnp.clip((svf - d0 * sf) / jnp.maximum(sff, 1e-30), 0.0, rho_cap(alpha_grid))
+            d_g = jnp.full_like(rho_g, d0)
+        m_grid = d_g[:, None] + rho_g[:, None] * f_grid
+        c_grid = jnp.sum(weights(m_grid) * (v - m_grid) ** 2, -1)
+        k0 = jnp.argmin(c_grid)
+        p0 = jnp.stack([alpha_grid[k0], rho_g[k0], d_g[k0]])
     else:
-        rho_g = jnp.clip((svf - d0 * sf) / jnp.maximum(sff, 1e-30), 0.0, rho_cap(alpha_grid))
-        d_g = jnp.full_like(rho_g, d0)
-    m_grid = d_g[:, None] + rho_g[:, None] * f_grid
-    c_grid = jnp.sum(weights(m_grid) * (v - m_grid) ** 2, -1)
-    k0 = jnp.argmin(c_grid)
-    p0 = jnp.stack([alpha_grid[k0], rho_g[k0], d_g[k0]])
+        # A refit from an earlier solution, moved inside the bounds the steps keep.
+        a_s = jnp.clip(start[0], ALPHA_MIN, ALPHA_MAX)
+        p0 = jnp.stack([a_s, jnp.clip(start[1], 0.0, rho_cap(a_s)), start[2] if free else d0])
 
     def lm_step(_, state):
         # The normal equations at p ride along: each iteration evaluates the model once, at pn.
@@ -206,6 +211,14 @@ def fit(sums: jnp.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, jnp.ndarra
 def fit_many(sums: jnp.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, jnp.ndarray]:
     """:func:`fit` vmapped over buffers (K, E, NCH); every output is (K,)."""
     return jax.vmap(lambda s: _fit_one(s, cfg))(sums)
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def fit_many_from(sums: jnp.ndarray, start: jnp.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, jnp.ndarray]:
+    """:func:`fit_many` started at ``start`` (K, 3) = (alpha, rho_s, diffuse) instead of the
+    alpha grid: the refit of buffers that changed little since their last fit, in
+    ``cfg.iters`` LM steps (a free diffuse starts at start[:, 2], a fixed one is the buffer's)."""
+    return jax.vmap(lambda s, p: _fit_one(s, cfg, p))(sums, start)
 
 
 def fit_batch(sums: np.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, np.ndarray]:
