@@ -226,7 +226,7 @@ def test_profile_labels_tell_lobes_apart_from_their_tails():
 
 def test_profile_labels_model_an_entry_as_its_average_and_leave_out_clipped_entries():
     fc = FitConfig(w_min=2.0, bistatic=False)
-    # A lobe as narrow as an entry: point-sampled at the centres, the 15 % broader lobe fits best.
+    # A lobe as narrow as an entry: point-sampled at the centres, the 15 % broader one fits better.
     a = 0.05
     lab, _ = brdf_cut.profile_labels(_lobe_buffer(a, 30, noise=0.0)[None], np.array([a / 1.15, a, a * 1.15]), fc, 2.0)
     assert lab[0] == 1

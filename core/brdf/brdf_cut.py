@@ -413,8 +413,8 @@ def _entry_lobes(log_alpha: jnp.ndarray, log_rho: jnp.ndarray, res: int, subsamp
 def entry_lobes(log_alpha: np.ndarray, log_rho: np.ndarray, res: int, subsamples: int) -> np.ndarray:
     """The HBSAB (K, E) of Ward lobes rho_s f(alpha; h, h), each entry's the mean over a
     subsamples^2 grid spanning it (as :func:`.fit.samples` models an entry): a lobe about as
-    narrow as an entry, point-sampled at the centres, reads sharper than its entries' averages
-    (alpha 0.05 data then fits a lobe 8 % broader best)."""
+    narrow as an entry, point-sampled at the centres, is sharper than its entries' averages
+    (alpha 0.05 data then fit a lobe 15 % broader better than their own)."""
     k = len(log_alpha)
     got = _entry_lobes(kmeans._padk(log_alpha), kmeans._padk(log_rho), res, int(subsamples))
     return np.asarray(got, np.float32)[:k]
@@ -427,10 +427,10 @@ def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_en
 
     Returns labels (U,) and confidence (U,): how much worse the second-best lobe fits, in
     units of the best fit's residual variance per entry (a chi-square difference; 0 when
-    the samples cannot tell the lobes apart, inf with one lobe). The lobes are taken at the
-    entry centres (``entry_lobes``), so every sum is a (U, E) x (E, K) product: 20x cheaper
-    than at each entry's sample centroid, and the units this labels see lobes' tails, where
-    a lobe varies slowly across an entry.
+    the samples cannot tell the lobes apart, inf with one lobe). The lobes are averaged over
+    each entry around its centre (``entry_lobes``), the same for every unit, so every sum is a
+    (U, E) x (E, K) product: 20x cheaper than around each entry's sample centroid, and the
+    units this labels see lobes' tails, where a lobe varies slowly across an entry.
 
     Entries holding any clipped sample are left out: the average of the rest is low (the
     brightest samples are missing), and a closed form has no place for a bound. Left in (up to
