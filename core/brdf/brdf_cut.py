@@ -305,18 +305,20 @@ def node_fits(sums: np.ndarray, fit_cfg: FitConfig, start: np.ndarray | None = N
     n = len(sums)
     warm = np.zeros(n, bool) if start is None else np.all(np.isfinite(start), 1)
     parts = []
-    for rows, fit_rows in ((np.flatnonzero(~warm), lambda c, st: fit_many(c, cfg)),
-                           (np.flatnonzero(warm), lambda c, st: fit_many_from(c, st, warm_cfg))):
+    for rows, started in ((np.flatnonzero(~warm), False), (np.flatnonzero(warm), True)):
         for s0 in range(0, len(rows), NODE_CHUNK):
             r_ = rows[s0:s0 + NODE_CHUNK]
             chunk = np.zeros((NODE_CHUNK,) + sums.shape[1:], np.float32)
             chunk[:len(r_)] = sums[r_]
-            st = np.zeros((NODE_CHUNK, 3), np.float32)
-            if start is not None:
-                st[:len(r_)] = np.nan_to_num(start[r_])
+            if started:
+                st = np.zeros((NODE_CHUNK, 3), np.float32)
+                st[:len(r_)] = start[r_]
+                got = fit_many_from(jnp.asarray(chunk), jnp.asarray(st), warm_cfg)
+            else:
+                got = fit_many(jnp.asarray(chunk), cfg)
             # Read back after the loop: jax dispatches asynchronously, so the next chunk is
             # assembled while this one is fitted.
-            parts.append((r_, fit_rows(jnp.asarray(chunk), jnp.asarray(st))))
+            parts.append((r_, got))
     if not parts:
         raise ValueError("node_fits: no buffers to fit")
     out = {k: np.zeros(n, v.dtype) for k, v in parts[0][1].items()}

@@ -192,6 +192,7 @@ def closest_half_angle_deg(sums: np.ndarray, w_min: float) -> np.ndarray:
     core; far above it the samples hold the lobe's tail or nothing of it."""
     res = int(round(sums.shape[-2] ** 0.5))
     deg = np.degrees(np.arccos(np.clip(np.asarray(square_to_hemi(jnp.asarray(entry_centres(res))))[:, 2], -1, 1)))
-    heavy = (np.asarray(sums)[..., W] + np.asarray(sums)[..., WS]) > w_min
+    sums = np.asarray(sums)
+    heavy = (sums[..., W] + sums[..., WS]) > w_min
     return np.where(heavy, deg.astype(np.float32), np.float32(90.0)).min(-1)
 
