@@ -81,8 +81,10 @@ def project_visible(points_board: np.ndarray, normals_board: np.ndarray, T_board
     R, t = T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32)
     # Board -> camera: p_cam = R^T (p - t), kept as rows (x, y, z) of (3, N) so that every
     # later step works on contiguous vectors. The operands are made C-contiguous: numpy
-    # hands a transposed view to its slow generic loop instead of BLAS (10x here).
-    pc = R.T @ np.ascontiguousarray((P - t).T)
+    # hands a transposed view to its slow generic loop instead of BLAS (10x here). t is
+    # subtracted from the rows: broadcast over an axis of length 3, as in P - t, it costs
+    # 4x the rest of the transform.
+    pc = R.T @ (np.ascontiguousarray(P.T) - t[:, None])
     nc = R.T @ np.ascontiguousarray(Nrm.T)
     # Facing test: cos of the normal with the unit direction from the point to the camera,
     # -n.p / |p| > min_cos, written without a division.
