@@ -18,7 +18,7 @@ D_RES = 32
 def diffuse_table(env: EnvTexels, res: int = D_RES) -> jnp.ndarray:
     """Padded table (2, res+2, res+2, 3) of D at the normals of a two-square texel grid."""
     nd = texel_directions(res).reshape(-1, 3)
-    d = np.asarray(diffuse_sum(env.dirs, env.radiance * env.d_omega[:, None], nd))
+    d = np.asarray(diffuse_sum(env.dirs, env.l_dw, nd))
     return jnp.asarray(pad_squares(d.reshape(2, res, res, 3)))
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import jax.numpy as jnp
 import numpy as np
@@ -17,6 +18,12 @@ class EnvTexels:
     dirs: jnp.ndarray
     radiance: jnp.ndarray
     d_omega: jnp.ndarray
+
+    @cached_property
+    def l_dw(self) -> jnp.ndarray:
+        """radiance * d_omega (T, 3), each texel's share of an integral. Kept: every S query
+        needs it, and an eager jax product costs about 0.5 ms a call."""
+        return self.radiance * self.d_omega[:, None]
 
     @property
     def res(self) -> int:

@@ -123,17 +123,14 @@ class ExactIntegrator:
     def nbytes(self) -> int:
         return int(self.env.dirs.nbytes + self.env.radiance.nbytes + self.env.d_omega.nbytes)
 
-    def _l_dw(self) -> jnp.ndarray:
-        return self.env.radiance * self.env.d_omega[:, None]
-
     def diffuse(self, n: jnp.ndarray) -> jnp.ndarray:
         """D(n) for unit normals (M, 3) -> (M, C)."""
-        return diffuse_sum(self.env.dirs, self._l_dw(), jnp.asarray(n, jnp.float32))
+        return diffuse_sum(self.env.dirs, self.env.l_dw, jnp.asarray(n, jnp.float32))
 
     def specular(self, n: jnp.ndarray, wo: jnp.ndarray, cluster: jnp.ndarray) -> jnp.ndarray:
         """S(n, wo; alpha[cluster]) for (M, 3), (M, 3), (M,) int -> (M, C); 0 where n.wo <= 0."""
         a = self.alphas[jnp.asarray(cluster)]
-        return specular_sum(self.env.dirs, self._l_dw(), jnp.asarray(n, jnp.float32),
+        return specular_sum(self.env.dirs, self.env.l_dw, jnp.asarray(n, jnp.float32),
                             jnp.asarray(wo, jnp.float32), a)
 
 

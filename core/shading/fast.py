@@ -230,7 +230,9 @@ class FastIntegrator:
         """S(n, wo; alpha[cluster]) for (M, 3), (M, 3), (M,) int -> (M, 3); 0 where n.wo <= 0.
 
         Rows are padded to a power of two (>= 256, few compiled shapes) after sorting the
-        broad lobes first; only the chunks holding real rows are computed.
+        broad lobes first; only the chunks holding real rows are computed. The rows are put
+        back in order on the device, so the result is not waited for here (jax dispatches
+        asynchronously): a caller can register the next frame meanwhile.
         """
         n, wo = np.asarray(n, np.float32), np.asarray(wo, np.float32)
         cluster = np.asarray(cluster, np.int32)
@@ -241,12 +243,12 @@ class FastIntegrator:
         pad = ((0, cap - m), (0, 0))
         c, p = self.coarse, self.peaks
         got = _specular(self.flat, self.res, self.off, self.samples, self.levels, self.alphas, self.albedo,
-                        c.dirs, c.radiance * c.d_omega[:, None], p.dirs, p.radiance * p.d_omega[:, None],
+                        c.dirs, c.l_dw, p.dirs, p.l_dw,
                         np.pad(n[order], pad),
                         np.pad(wo[order], pad), np.pad(cluster[order], (0, cap - m)), int(broad.sum()), m)
-        out = np.empty((m, 3), np.float32)
-        out[order] = np.asarray(got)[:m]
-        return jnp.asarray(out)
+        back = np.empty(m, np.int32)
+        back[order] = np.arange(m, dtype=np.int32)
+        return got[back]
 
 
 def _coarse(env_squares: np.ndarray) -> EnvTexels:

@@ -138,7 +138,7 @@ def make_haar(env_squares: np.ndarray, alphas: np.ndarray, normal_res: int = NOR
         raise ValueError(f"haar: top_k={top_k} must be between 1 and local_res^2={local_res ** 2}")
     env = env_texels(env_squares)
     frames = tangent_frames(jnp.asarray(texel_directions(normal_res).reshape(-1, 3)))
-    g = local_lighting(env.dirs, env.radiance * env.d_omega[:, None], frames, local_res)
+    g = local_lighting(env.dirs, env.l_dw, frames, local_res)
     coef = haar2d(jnp.moveaxis(g, -1, 1)).reshape(g.shape[0], 3, -1)        # (J, 3, Rl^2)
     _, cidx = jax.lax.top_k(jnp.abs(coef).sum(1), top_k)
     cval = jnp.take_along_axis(coef, cidx[:, None, :], 2).transpose(0, 2, 1)

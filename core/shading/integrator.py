@@ -7,7 +7,8 @@ clusters' Ward alphas, then answers
 - ``specular(n (M, 3), wo (M, 3), cluster (M,) int) -> S (M, 3)`` (0 where n.wo <= 0)
 
 for unit normals and unit directions toward the viewer, both in the environment's
-(board) frame. ``nbytes`` is its precomputed memory.
+(board) frame, as jax arrays that may still be computing (jax dispatches asynchronously;
+``np.asarray`` waits). ``nbytes`` is its precomputed memory.
 """
 from __future__ import annotations
 
