@@ -3,9 +3,13 @@ accuracy on a virtual Kinect session for each integrator.
 
 Timing: a 14 cm sphere of N points on the board, seen from 0.6 m and 50 degrees up with
 the board's four white circles in view, a ray-cast depth frame and a GRBG frame; one frame
-of pass 1 (demosaic, calibration, registration, histogram update) and one of pass 2 (the
-same registration plus S for the stage's per-frame sample budget, and for 4096, and the
-eq. 8 sums). Medians over repeats.
+of pass 1 (demosaic, calibration, registration, histogram update), and pass 2 as the stage
+runs it: per frame the same registration, then :func:`rho_s_draw` (the draw of the stage's
+per-frame sample budget, and of 4096, and their S) and :func:`add_rho_s` (the sums). The
+stage adds each frame's sums one frame late, so S computes while the next frame registers;
+the pass-2 frame is the time per frame of a run of frames in that order. Its parts alone
+(registration, then draw + S + sums waited for) are printed beside it. Medians over
+repeats.
 
     .venv/bin/python benchmarks/bench_appearance.py [--points 100000] [--sim] [--sim-frames 120]
 """
@@ -20,7 +24,7 @@ import numpy as np
 
 from appfusion.core.appearance.rho_d import RhoDHistogram
 from appfusion.core.appearance.rho_s import RhoSSums
-from appfusion.core.appearance.stage import RHO_S_SAMPLES, _Frames, _specular, run_albedo
+from appfusion.core.appearance.stage import RHO_S_SAMPLES, _Frames, add_rho_s, rho_s_draw, run_albedo
 from appfusion.core.frames import Frame
 from appfusion.core.recording.writer import default_meta
 from appfusion.core.session import Settings, StageContext
@@ -95,32 +99,46 @@ def _runs_ms(fn, reps):
 
 def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(RHO_S_SAMPLES, 4096)) -> dict:
     """Wall and CPU ms of one frame's registration + calibration and histogram update (pass 1),
-    and of S + sums per (integrator, budget) (pass 2, the same registration excluded)."""
+    and per (integrator, budget) of draw + S + sums alone ("pass2_parts", the registration
+    excluded) and of a pass-2 frame as the stage pipelines it ("pass2", each of ``reps``
+    runs of ``reps`` frames, per frame)."""
     pts, nrm, T, meta, depth, rgb = _scene(n_points)
     src = types.SimpleNamespace(meta=meta)
     geo = types.SimpleNamespace(points_board=pts, normals_board=nrm, frame_ids=np.array([0]), T_board_depth=T[None])
     ctx = types.SimpleNamespace(source=src)
     fr = _Frames(ctx, geo, 0.3)
     d_fr, c_fr = Frame(0, 0.0, "albedo", "depth", depth), Frame(1, 0.0, "albedo", "rgb", rgb)
-    idx, L, wo, _ = fr.samples(d_fr, c_fr)
+    idx, L, eye, _ = fr.samples(d_fr, c_fr)
     hist = RhoDHistogram.empty(n_points)
     D = np.ones((n_points, 3), np.float32)
+    rho_d = np.full((n_points, 3), 0.5, np.float32)
+    seen = np.ones(n_points, bool)
     labels = (np.arange(n_points) % 3).astype(np.int32)
     r = {"n_points": n_points, "seen": len(idx), "reps": reps, "hist_mb": hist.nbytes / 1e6,
          "reg": _runs_ms(lambda: fr.samples(d_fr, c_fr), reps),
          "hist": _runs_ms(lambda: hist.add(idx, L / D[idx]), reps), "pass2": {}}  # each (wall, cpu)
+    r["pass2_parts"] = {}
     for name in integrators:
         integ = make_integrator(name, office(128), np.float32([0.05, 0.2, 0.5]))
         sums = RhoSSums.empty(3, n_points)
         for budget in budgets:
-            sel = np.random.default_rng(0).permutation(len(idx))[:budget]
-            i = idx[sel]
+            def parts():
+                add_rho_s(sums, rho_s_draw(fr, integ, idx, L, eye, 1, seen, labels, D, rho_d, budget),
+                          labels, D, rho_d, None, 0.0)
 
-            def step():
-                S = _specular(integ, nrm[i], wo[sel], labels[i], budget)
-                sums.add(labels[i], i, S, L[sel] - D[i] * 0.5)
+            def frames():
+                # the stage's order: register frame k, add frame k-1's sums, draw frame k
+                pending = None
+                for k in range(reps):
+                    got = fr.samples(d_fr, c_fr)
+                    if pending is not None:
+                        add_rho_s(sums, pending, labels, D, rho_d, None, 0.0)
+                    pending = rho_s_draw(fr, integ, got[0], got[1], got[2], k, seen, labels, D, rho_d, budget)
+                add_rho_s(sums, pending, labels, D, rho_d, None, 0.0)
 
-            r["pass2"][(name, budget)] = _runs_ms(step, reps)
+            r["pass2_parts"][(name, budget)] = _runs_ms(parts, reps)
+            wall, cpu = _runs_ms(frames, reps)
+            r["pass2"][(name, budget)] = ([t / reps for t in wall], [t / reps for t in cpu])
     return r
 
 
@@ -131,10 +149,10 @@ def bench_frame(n_points: int, reps: int) -> None:
     print(f"points {n_points}, seen in the frame {r['seen']} (medians, wall ms)")
     print(f"registration + calibration per frame: {t_reg:.1f} ms; histogram update: {t_hist:.1f} ms; "
           f"pass 1 frame: {t_reg + t_hist:.1f} ms; histogram memory {r['hist_mb']:.1f} MB")
-    for (name, budget), (ts, cs) in r["pass2"].items():
-        cpu = med(r["reg"][1]) + med(cs)
-        print(f"pass 2, {name}, {budget} S samples per frame: S + sums {med(ts):.1f} ms; "
-              f"pass 2 frame: {t_reg + med(ts):.1f} ms ({cpu:.1f} ms CPU)")
+    for key, (ts, cs) in r["pass2"].items():
+        name, budget = key
+        print(f"pass 2, {name}, {budget} S samples per frame: pass 2 frame {med(ts):.1f} ms ({med(cs):.1f} ms "
+              f"CPU); alone: registration {t_reg:.1f} + draw, S and sums {med(r['pass2_parts'][key][0]):.1f} ms")
 
 
 def collect(quick: bool) -> list:
@@ -149,12 +167,11 @@ def collect(quick: bool) -> list:
            M("appearance: RGB pass 1 histogram update per frame", r["hist"][0]),
            Metric("appearance: rho_d histogram memory", r["hist_mb"], "MB", note=note)]
     for (name, budget), (ts, cs) in r["pass2"].items():
-        # registration is shared by both passes; the pass-2 frame is registration + S + sums
-        frame = [a + b for a, b in zip(r["reg"][0], ts)]
-        cpu = [a + b for a, b in zip(r["reg"][1], cs)]
-        out.append(M(f"appearance: RGB update per frame, {name} (pass 2, {budget} S samples)", frame,
+        parts = r["pass2_parts"][(name, budget)][0]
+        out.append(M(f"appearance: RGB update per frame, {name} (pass 2, {budget} S samples)", ts,
                      target="<= 10" if name == "fast" else None,
-                     extra={"s_and_sums_ms": float(np.median(ts)), "cpu_ms": float(np.median(cpu))}))
+                     extra={"cpu_ms": float(np.median(cs)), "draw_s_and_sums_alone_ms": float(np.median(parts)),
+                            "serial_ms": float(np.median(r["reg"][0]) + np.median(parts))}))
     return out
 
 

@@ -41,7 +41,7 @@ class FlatScene:
                 yield Frame(i, k / 30.0, "albedo", s, data)
 
 
-def _ctx(integrator="fast", checkpoint=None):
+def _ctx(integrator="fast", checkpoint=None, checkpoint_every=2):
     g = np.linspace(-0.05, 0.05, 20)
     x, y = np.meshgrid(g, g)
     pts = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1).astype(np.float32)
@@ -52,7 +52,7 @@ def _ctx(integrator="fast", checkpoint=None):
                                 T_board_depth=np.stack([src.poses[i] for i in sorted(src.poses)]))
     refl = types.SimpleNamespace(labels=np.zeros(len(pts), np.int32), alpha=np.float32([0.2]))
     env = types.SimpleNamespace(env_squares=np.full((2, 32, 32, 3), 2.0, np.float32))
-    st = Settings(n_points=1000, integrator=integrator, options={"albedo": {"checkpoint_every": 2}})
+    st = Settings(n_points=1000, integrator=integrator, options={"albedo": {"checkpoint_every": checkpoint_every}})
     return StageContext("albedo", src, st, {"geometry": geo, "reflectance": refl, "environment": env},
                         checkpoint=checkpoint)
 
@@ -84,13 +84,21 @@ def test_flat_scene_known_albedo(integrator):
     assert any("never seen" in w for w in ctx.warnings)
 
 
-def test_resume_from_checkpoint_gives_the_same_result():
+def test_every_frame_reaches_the_rho_s_sums():
+    # Each frame's samples are added one frame late; the pass's last frame too, with no
+    # checkpoint after it. The per-frame budget exceeds the points in view, so all count.
+    res, _ = _run(run_albedo(_ctx(checkpoint_every=4)))
+    assert res.rho_s_count.sum() == res.seen_count.sum() > 0
+
+
+@pytest.mark.parametrize("rho_s_pass", [1, 3])
+def test_resume_from_checkpoint_gives_the_same_result(rho_s_pass):
     full, _ = _run(run_albedo(_ctx()))
     ctx = _ctx()
-    _, last = _run(run_albedo(ctx), stop_after=N_SHOTS + 3)  # inside the rho_s pass
+    _, last = _run(run_albedo(ctx), stop_after=rho_s_pass * N_SHOTS + 3)  # inside a rho_s pass
     assert last.preview == {} or "colour" in last.preview
     ck = {k: (np.array(v) if isinstance(v, np.ndarray) else v) for k, v in ctx.checkpoint.items()}
-    assert ck["pass"] == 1
+    assert ck["pass"] == rho_s_pass
     resumed, _ = _run(run_albedo(_ctx(checkpoint=ck)))
     assert np.allclose(resumed.rho_d, full.rho_d) and np.allclose(resumed.rho_s, full.rho_s, atol=1e-6)
     assert resumed.rho_s_count.tolist() == full.rho_s_count.tolist()
@@ -101,6 +109,27 @@ def test_missing_environment_is_reported():
     del ctx.results["environment"]
     res, _ = _run(run_albedo(ctx))
     assert res is None and "environment" in ctx.warnings[0]
+
+
+def _draw_by_definition(labels, budget, priority):
+    """The first ``budget`` samples ordered by (rank of the priority within the cluster, priority)."""
+    rank = np.empty(len(labels), int)
+    for k in np.unique(labels):
+        mem = np.flatnonzero(labels == k)
+        rank[mem[np.argsort(priority[mem])]] = np.arange(len(mem))
+    return np.array(sorted(range(len(labels)), key=lambda j: (rank[j], priority[j]))[:budget], int)
+
+
+def test_per_cluster_draw_is_the_rank_then_priority_order():
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        k = int(rng.integers(1, 7))
+        weights = rng.random(k) ** 3
+        labels = rng.choice(k, size=int(rng.integers(0, 200)), p=weights / weights.sum())
+        prio = rng.random(len(labels))
+        budget = int(rng.integers(0, 220))
+        got = per_cluster_draw(labels, budget, prio)
+        assert got.tolist() == _draw_by_definition(labels, budget, prio).tolist(), (labels, budget)
 
 
 def test_per_cluster_draw_fills_clusters_evenly():

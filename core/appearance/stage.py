@@ -107,7 +107,9 @@ class _Frames:
         self.lut = linear_lut(meta)
 
     def samples(self, depth_fr, rgb_fr):
-        """-> (idx (M,), L (M, 3) calibrated, wo (M, 3), counts dict) or None when the pose is unknown."""
+        """-> (idx (M,), L (M, 3) calibrated, eye (3,) the RGB camera's centre in the board frame,
+        counts dict) or None when the pose is unknown. Directions to the camera are left to
+        :meth:`view_dirs`: pass 2 needs them for its drawn samples only."""
         T_bd = self.pose.get(int(depth_fr.i))
         if T_bd is None:
             return None
@@ -121,16 +123,22 @@ class _Frames:
         white, _ = reference_white(rgb8, T_br, self.K_rgb, self.meta["markers"], lut=self.lut, depth_m=depth_m,
                                    K_depth=self.K_depth, T_rgb_depth=self.T_rgb_depth)
         if white is None:
-            return idx[:0], L[:0], L[:0], {"no_reference": len(idx), "saturated": 0}
+            return idx[:0], L[:0], T_br[:3, 3].astype(np.float32), {"no_reference": len(idx), "saturated": 0}
         # The look-up is monotone, so a sample's brightest channel is that of its largest code.
         # Column by column: numpy reduces a 3-long axis 10x slower.
         top = np.maximum(np.maximum(codes[:, 0], codes[:, 1]), codes[:, 2])
         ok = np.flatnonzero(self.lut[top] < SATURATED)
         n_sat = len(idx) - len(ok)
-        idx, L = idx[ok], L[ok] / white
-        wo = T_br[:3, 3].astype(np.float32) - self.P[idx]
+        if n_sat:
+            idx, L = idx[ok], L[ok]
+        L /= white
+        return idx, L, T_br[:3, 3].astype(np.float32), {"no_reference": 0, "saturated": n_sat}
+
+    def view_dirs(self, idx: np.ndarray, eye: np.ndarray) -> np.ndarray:
+        """Unit directions (M, 3) from the points idx (M,) to the camera centre eye (3,)."""
+        wo = eye - self.P[idx]
         wo /= np.sqrt(wo[:, 0] ** 2 + wo[:, 1] ** 2 + wo[:, 2] ** 2)[:, None]
-        return idx, L, wo, {"no_reference": 0, "saturated": n_sat}
+        return wo
 
 
 def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | None]:
@@ -190,6 +198,13 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                   "rho_s": rho_s}
         ctx.save_checkpoint({**state, **{k: np.array(v) for k, v in arrays.items()}})
 
+    pending: list[RhoSDraw] = []    # the last pass-2 frame's draw, its S still computing
+
+    def add_pending():
+        robust = robust_k > 0 and state["pass"] > 1
+        while pending:
+            add_rho_s(sums, pending.pop(), labels, D, rho_d, rho_s if robust else None, robust_k)
+
     next_preview_t = 0.0
     while state["pass"] < len(passes):
         kind = passes[state["pass"]]
@@ -203,7 +218,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                                                   "rgb"):
             got = frames.samples(depth_fr, rgb_fr)
             if got is not None:
-                idx, L, wo, counts = got
+                idx, L, eye, counts = got
                 if state["pass"] == 0:
                     state["n_saturated"] += counts["saturated"]
                     state["n_no_reference"] += counts["no_reference"]
@@ -211,26 +226,21 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                 if kind == "rho_d":
                     y = L
                     if with_spec:
-                        y = L - rho_s[labels[idx]] * _specular(integ, frames.N[idx], wo, labels[idx], budget)
+                        S = _waited(_specular(integ, frames.N[idx], frames.view_dirs(idx, eye), labels[idx],
+                                              budget), len(idx))
+                        y = L - rho_s[labels[idx]] * S
                     hist.add(idx, np.maximum(y, 0.0) / np.maximum(D[idx], 1e-8))
                 else:
-                    keep = np.flatnonzero(seen[idx])
-                    prio = np.random.default_rng(int(rgb_fr.i)).random(len(keep))
-                    keep = keep[per_cluster_draw(labels[idx[keep]], budget, prio)]
-                    i = idx[keep]
-                    S = _specular(integ, frames.N[i], wo[keep], labels[i], budget)
-                    y = L[keep] - D[i] * rho_d[i]
-                    w = None
-                    if robust_k > 0 and state["pass"] > 1:
-                        # A rho_s from the pass before says which samples the model cannot explain.
-                        prev = rho_s[labels[i]] * S
-                        w = biweight(y - prev, D[i] * rho_d[i] + prev, robust_k)
-                    sums.add(labels[i], i, S, y, w)
+                    # One frame behind: this frame's S computes while the next one registers.
+                    add_pending()
+                    pending.append(rho_s_draw(frames, integ, idx, L, eye, int(rgb_fr.i), seen, labels, D, rho_d,
+                                              budget))
             state["next_frame"] = int(rgb_fr.i) + 1
             state["done_in_pass"] += 1
             frac = (state["pass"] + state["done_in_pass"] / max(n_total, 1)) / len(passes)
             preview = {}
             if state["done_in_pass"] % 10 == 0 and time.monotonic() >= next_preview_t:
+                add_pending()
                 t_preview = time.monotonic()
                 if kind == "rho_d":
                     r, _ = hist.percentile(q_refine if with_spec else q)
@@ -241,9 +251,11 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                                "colour": (rho_d * D + rs[labels] * D).astype(np.float32)}
                 next_preview_t = t_preview + (time.monotonic() - t_preview) / PREVIEW_SHARE
             if state["done_in_pass"] % every == 0:
+                add_pending()
                 save()
             yield Progress(STAGE, min(frac, 1.0), f"{kind} pass {state['pass'] + 1}/{len(passes)}: "
                            f"frame {state['done_in_pass']}/{n_total}", preview)
+        add_pending()
         if kind == "rho_d":
             rho_d, seen = hist.percentile(q_refine if with_spec else q)
         else:
@@ -272,36 +284,114 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                         state["n_no_reference"], state["n_frames"], within)
 
 
+@dataclass
+class RhoSDraw:
+    """A pass-2 frame's drawn samples: points i (B,), L - D rho_d (B, 3), and their S still
+    computing (:func:`_specular`'s blocks)."""
+
+    i: np.ndarray
+    y: np.ndarray
+    S_blocks: list
+
+
+def rho_s_draw(frames: _Frames, integ, idx: np.ndarray, L: np.ndarray, eye: np.ndarray, seed: int,
+               seen: np.ndarray, labels: np.ndarray, D: np.ndarray, rho_d: np.ndarray, budget: int) -> RhoSDraw:
+    """One pass-2 frame's samples for the rho_s sums: of the frame's registered samples
+    (idx (M,), L (M, 3), camera centre eye (3,)), those of points with a rho_d (seen (N,)
+    bool), at most ``budget`` drawn by :func:`per_cluster_draw` with priorities seeded by
+    ``seed`` (the frame index, so a resumed pass draws the same). labels (N,), D and rho_d
+    (N, 3) are per point. S is dispatched, not waited for: :func:`add_rho_s` waits.
+    """
+    keep = np.flatnonzero(seen[idx])
+    prio = np.random.default_rng(seed).random(len(keep))
+    keep = keep[per_cluster_draw(labels[idx[keep]], budget, prio)]
+    i = idx[keep]
+    return RhoSDraw(i, L[keep] - D[i] * rho_d[i],
+                    _specular(integ, frames.N[i], frames.view_dirs(i, eye), labels[i], budget))
+
+
+def add_rho_s(sums: RhoSSums, draw: RhoSDraw, labels: np.ndarray, D: np.ndarray, rho_d: np.ndarray,
+              rho_s_before: np.ndarray | None, robust_k: float) -> None:
+    """Add a frame's draw to the rho_s sums once its S is back. With ``rho_s_before`` (K, 3),
+    the pass before's rho_s, each sample is weighted by Tukey's biweight (``robust_k``) of its
+    residual against that model: it says which samples the model cannot explain."""
+    i, y = draw.i, draw.y
+    S = _waited(draw.S_blocks, len(i))
+    w = None
+    if rho_s_before is not None:
+        prev = rho_s_before[labels[i]] * S
+        w = biweight(y - prev, D[i] * rho_d[i] + prev, robust_k)
+    sums.add(labels[i], i, S, y, w)
+
+
 def per_cluster_draw(labels: np.ndarray, budget: int, priority: np.ndarray) -> np.ndarray:
-    """Indices of at most ``budget`` of the M samples with cluster labels (M,): in each
-    cluster the samples of lowest ``priority`` (M,) float, the clusters as evenly filled
-    as their sizes allow. Random priorities give a uniform random subset of each cluster.
+    """Indices of at most ``budget`` of the M samples with cluster labels (M,) int >= 0: in
+    each cluster the samples of lowest ``priority`` (M,) float, the clusters as evenly
+    filled as their sizes allow. Random priorities give a uniform random subset of each
+    cluster.
+
+    The order is by rank within the cluster, then priority: the first ``budget`` of that
+    order are the draw. Each cluster takes min(size, r) for the largest level r that fits,
+    and the budget left over goes to the clusters whose next sample (rank r) has the lowest
+    priority. Only selections are sorted (argpartition per cluster), not all M samples:
+    3 full sorts of M = 30,000 cost 5 ms a frame.
 
     Eq. 8 is a ratio of sums within a cluster, so a cluster's sampling rate in a frame only
     reweights that frame's samples, never biases the fit; an even share keeps a small
     cluster (a hoof, a handle) from getting a handful of samples per frame when the draw is
     uniform over the whole frame.
     """
-    order = np.argsort(priority, kind="stable")
-    lab = labels[order]
-    by_label = np.argsort(lab, kind="stable")
-    first = np.searchsorted(lab[by_label], lab[by_label])
-    rank = np.empty(len(lab), np.int64)
-    rank[by_label] = np.arange(len(lab)) - first
-    return order[np.argsort(rank, kind="stable")[:budget]]
+    labels = np.asarray(labels)
+    priority = np.asarray(priority)
+    budget = max(int(budget), 0)
+    sizes = np.bincount(labels) if len(labels) else np.zeros(0, np.int64)
+    # The largest level r with sum(min(size, r)) <= budget, by bisection over [0, max size].
+    lo, hi = 0, int(sizes.max(initial=0))
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if np.minimum(sizes, mid).sum() <= budget:
+            lo = mid
+        else:
+            hi = mid - 1
+    take = np.minimum(sizes, lo)
+    left = budget - int(take.sum())
+    members, ranked = [], []
+    for k in np.flatnonzero(sizes):
+        mem = np.flatnonzero(labels == k)
+        q = min(int(take[k]) + 1, len(mem))             # rank r too, in case it is topped up
+        first = mem[np.argpartition(priority[mem], q - 1)[:q]] if q < len(mem) else mem
+        members.append(first[np.argsort(priority[first], kind="stable")])
+    # Clusters that hold a sample of rank r compete for what is left, lowest priority first.
+    extra = [k for k, m in enumerate(members) if len(m) > take[labels[m[0]]]]
+    nxt = np.array([priority[members[k][-1]] for k in extra])
+    winners = {extra[j] for j in np.argsort(nxt, kind="stable")[:left]}
+    for k, m in enumerate(members):
+        ranked.append(m[:int(take[labels[m[0]]]) + (k in winners)])
+    if not ranked:
+        return np.zeros(0, np.int64)
+    pick = np.concatenate(ranked)
+    rank = np.concatenate([np.arange(len(m)) for m in ranked])
+    return pick[np.lexsort((priority[pick], rank))]
 
 
-def _specular(integ, n: np.ndarray, wo: np.ndarray, cluster: np.ndarray, cap: int) -> np.ndarray:
-    """S for M samples, evaluated in fixed-size blocks of ``cap`` (one compiled shape)."""
-    m = len(n)
-    out = np.empty((m, 3), np.float32)
-    for a in range(0, m, cap):
-        b = min(a + cap, m)
+def _specular(integ, n: np.ndarray, wo: np.ndarray, cluster: np.ndarray, cap: int) -> list:
+    """S for M samples (M, 3) each, in fixed-size blocks of ``cap`` (one compiled shape),
+    dispatched and not waited for: -> the blocks' results, (cap, 3) jax arrays, for
+    :func:`_waited`."""
+    blocks = []
+    for a in range(0, len(n), cap):
+        b = min(a + cap, len(n))
         pad = cap - (b - a)
         nn = np.pad(n[a:b], ((0, pad), (0, 0)), constant_values=0.0)
         nn[b - a:, 2] = 1.0
         ww = np.pad(wo[a:b], ((0, pad), (0, 0)), constant_values=0.0)
         ww[b - a:, 2] = 1.0
-        cc = np.pad(cluster[a:b], (0, pad))
-        out[a:b] = np.asarray(integ.specular(nn, ww, cc))[:b - a]
-    return out
+        blocks.append(integ.specular(nn, ww, np.pad(cluster[a:b], (0, pad))))
+    return blocks
+
+
+def _waited(blocks: list, m: int) -> np.ndarray:
+    """The M rows (M, 3) float32 of :func:`_specular`'s blocks, once computed."""
+    if not blocks:
+        return np.zeros((0, 3), np.float32)
+    return np.concatenate([np.asarray(b, np.float32) for b in blocks])[:m]
