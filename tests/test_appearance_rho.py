@@ -29,6 +29,36 @@ def test_percentile_ignores_a_few_highlights_and_outliers():
     assert abs(rho[0, 0] - np.quantile(r, 0.1)) < 0.02
 
 
+def test_trimmed_mean_of_known_samples():
+    h = RhoDHistogram.empty(3)
+    rng = np.random.default_rng(2)
+    r = rng.uniform(0.3, 0.5, 400)          # interquartile mean 0.4
+    for x in r:
+        h.add(np.array([0]), np.full((1, 3), x))
+    # half the samples at 0.2, half at 0.6, each in one bin: the trim cuts whole bins' shares
+    for x in [0.2] * 50 + [0.6] * 50:
+        h.add(np.array([2]), np.full((1, 3), x))
+    rho, seen = h.trimmed_mean(0.25)
+    assert seen.tolist() == [True, False, True] and np.all(rho[1] == 0)
+    assert np.allclose(rho[0], 0.4, rtol=0.01)
+    # 25 % of each bin's share is cut: the middle holds 25 samples of each, mean 0.4 (bins ~5 % wide)
+    assert np.allclose(rho[2], 0.4, rtol=0.03)
+    assert np.allclose(h.trimmed_mean(0.0)[0][0], r.mean(), rtol=0.01)
+    assert np.array_equal(h.trimmed_mean(0.5)[0], h.percentile(0.5)[0])
+    with pytest.raises(ValueError, match="trim"):
+        h.trimmed_mean(0.6)
+
+
+def test_trimmed_mean_leaves_out_highlights_that_pull_the_mean():
+    h = RhoDHistogram.empty(1)
+    rng = np.random.default_rng(3)
+    r = np.concatenate([0.4 * (1 + 0.2 * rng.standard_normal(40)), [1.9, 1.7, 1.5, 0.0]])
+    for x in r:
+        h.add(np.array([0]), np.full((1, 3), x))
+    rho, _ = h.trimmed_mean(0.25)
+    assert abs(rho[0, 0] - 0.4) < 0.03 and abs(r.mean() - 0.4) > 0.05
+
+
 def test_bins_cover_range_and_reject_duplicates():
     assert ratio_bin(np.array([0.0, 1e-9, 1.0, 100.0])).tolist() == [0, 0, ratio_bin(np.array(1.0)), N_BINS - 1]
     with pytest.raises(ValueError, match="ascending"):

@@ -91,7 +91,7 @@ def test_every_frame_reaches_the_rho_s_sums():
     assert res.rho_s_count.sum() == res.seen_count.sum() > 0
 
 
-@pytest.mark.parametrize("rho_s_pass", [1, 3])
+@pytest.mark.parametrize("rho_s_pass", [1, 4])    # passes: rho_d, rho_s, rho_s (robust), rho_d, rho_s
 def test_resume_from_checkpoint_gives_the_same_result(rho_s_pass):
     full, _ = _run(run_albedo(_ctx()))
     ctx = _ctx()

@@ -3,7 +3,8 @@
 Each registered RGB sample of point i adds one count to the bin of L / D_i in its
 channel. rho_d is then the 10th percentile of those ratios (the paper's choice over
 the minimum, for robustness to mis-registration), read from the cumulative histogram
-with log-linear interpolation inside the bin.
+with log-linear interpolation inside the bin. Once the highlights are taken out of the
+samples (the stage's refine passes) a trimmed mean serves better (:meth:`trimmed_mean`).
 
 Bins: N_BINS = 128 log-spaced over [2^-8, 2^1] (14.2 bins per octave, 5 % wide), with
 ratios outside clamped into the end bins (a ratio above 2 is a highlight, never the
@@ -75,6 +76,37 @@ class RhoDHistogram:
         return np.where(seen[:, None], rho, 0.0).astype(np.float32), seen
 
 
+    def trimmed_mean(self, trim: float) -> tuple[np.ndarray, np.ndarray]:
+        """rho_d (N, 3) float32, the mean of each point's ratios between its ``trim`` and
+        1 - ``trim`` quantiles (0 <= trim < 0.5; 0.25 is the interquartile mean), and the mask
+        (N,) of points with samples, as :meth:`percentile`. trim = 0.5 reads the median.
+
+        A bin counts as its samples' mean, log-uniform inside it ((hi - lo) / ln(hi / lo));
+        the bins that straddle a quantile count in part. With ~20 samples of 20 % spread per
+        point, the interquartile mean's noise is about 10 % below the median's (it uses more
+        of the samples) and it still leaves out a stray highlight or a mis-registered pixel.
+        """
+        if not 0.0 <= trim <= 0.5:
+            raise ValueError(f"RhoDHistogram.trimmed_mean: trim={trim} must be between 0 and 0.5")
+        if trim == 0.5:
+            return self.percentile(0.5)
+        n = len(self.counts)
+        rows = self.counts.reshape(n * 3, N_BINS)
+        mean = np.empty(n * 3, np.float32)
+        tot = np.empty(n * 3, np.float32)
+        for a in range(0, len(rows), _CHUNK_ROWS):
+            c = rows[a:a + _CHUNK_ROWS].astype(np.float32)
+            cum = c @ _UP_TO_ALL                              # inclusive prefix sums, exact below 2^24
+            t = cum[:, -1:]
+            # each bin's count inside [trim, 1 - trim] of the row's total
+            inside = np.clip(np.minimum(cum, (1 - trim) * t) - np.maximum(cum - c, trim * t), 0.0, None)
+            w = inside.sum(1)
+            mean[a:a + _CHUNK_ROWS] = (inside @ _BIN_MEANS) / np.maximum(w, np.float32(1e-12))
+            tot[a:a + _CHUNK_ROWS] = t[:, 0]
+        seen = tot.reshape(n, 3).min(-1) > 0
+        return np.where(seen[:, None], mean.reshape(n, 3), 0.0).astype(np.float32), seen
+
+
 # The percentile's search runs in two levels, blocks of _BLOCK bins and then the bins of one
 # block, with the cumulative counts as float32 matrix products (exact: counts stay below 2^24),
 # over _CHUNK_ROWS histogram rows at a time so that the temporaries stay in the cache. numpy's
@@ -86,6 +118,9 @@ _CHUNK_ROWS = 8192
 # zero, the last column the row's total).
 _BEFORE_BLOCK = (np.arange(N_BINS)[:, None] // _BLOCK < np.arange(_N_BLOCKS + 1)[None, :]).astype(np.float32)
 _UP_TO_BIN = np.triu(np.ones((_BLOCK, _BLOCK), np.float32))   # (BLOCK, BLOCK) inclusive prefix sums
+_UP_TO_ALL = np.triu(np.ones((N_BINS, N_BINS), np.float32))    # (N_BINS, N_BINS) the same over a row
+_EDGES = np.exp2(LOG2_LO + np.arange(N_BINS + 1) * (LOG2_HI - LOG2_LO) / N_BINS)
+_BIN_MEANS = ((_EDGES[1:] - _EDGES[:-1]) / np.log(_EDGES[1:] / _EDGES[:-1])).astype(np.float32)   # (N_BINS,)
 
 
 def _crossing(counts: np.ndarray, q: np.float32) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

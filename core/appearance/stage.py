@@ -5,9 +5,11 @@ and feeds L / D into the point's histograms (:mod:`.rho_d`); rho_d is their 10th
 percentile. Pass 2 goes over the frames again with rho_d fixed and accumulates the
 least-squares sums of eq. 8 per cluster (:mod:`.rho_s`). Option ``refine`` (default 1)
 adds that many alternations: rho_d again from (L - S rho_s) / D, then rho_s again. With
-the highlights taken out, those rho_d passes read the ``refine_percentile`` (default 0.5):
-a low percentile guards against highlights, and once they are gone it only reads the
-noise's low tail (biased low, the more so the fewer frames saw the point). One
+the highlights taken out, those rho_d passes read a trimmed mean, the mean between the
+``refine_trim`` and 1 - ``refine_trim`` quantiles (default 0.25, the interquartile mean;
+0.5 is the median, the default until session 7): a low percentile guards against
+highlights, and once they are gone it only reads the noise's low tail (biased low, the
+more so the fewer frames saw the point), and the median uses fewer of the samples. One
 alternation is the default because it measured better on every virtual-Kinect scene
 (docs/appearance.md): rho_d RMSE 0.049 -> 0.030 (three materials), 0.060 -> 0.025 (Fig. 7
 ball), 0.075 -> 0.058 (Spot); a second one changes rho_d by < 0.001.
@@ -17,6 +19,11 @@ against the previous pass's model, relative to the predicted radiance (``robust_
 default 1.0: a sample off by the whole prediction counts 0; 0 turns it off). Sharp
 highlights of points labelled into a broad-lobe cluster otherwise pull that cluster's
 rho_s up: the worst cluster's error 49 % -> 33 % (three materials), 23 % -> 21 % (Spot).
+With refinement, a second rho_s pass runs before the first refined rho_d, so that what
+the refinement takes out is a robust rho_s: the first one read the three-materials rough
+cluster 0.24-0.25 for 0.15, and the refined rho_d under it low (passes: rho_d, rho_s,
+rho_s, then rho_d, rho_s per alternation). The pass costs 1024 S per frame, a tenth of
+a refined rho_d pass.
 
 rho_s is the "within" estimate by default (option ``rho_s_fit``; :mod:`.rho_s`): from how
 each point's radiance changes with the view, with rho_d free per point, so that rho_d's
@@ -30,7 +37,7 @@ three-materials and Fig. 7 sessions and keeps the frame near 10 ms. D is evaluat
 point.
 
 Options (``Settings.options["albedo"]``): rho_s_samples, rho_s_fit, refine, percentile (default
-0.1, the paper's), refine_percentile, robust_k, min_cos (grazing samples rejected, default 0.3), checkpoint_every
+0.1, the paper's), refine_trim, robust_k, min_cos (grazing samples rejected, default 0.3), checkpoint_every
 (frames, default 20).
 """
 from __future__ import annotations
@@ -157,14 +164,15 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     budget = int(opt("rho_s_samples", RHO_S_SAMPLES))
     refine = int(opt("refine", 1))
     q = float(opt("percentile", 0.1))
-    q_refine = float(opt("refine_percentile", 0.5))
+    trim = float(opt("refine_trim", 0.25))
     robust_k = float(opt("robust_k", 1.0))
     estimator = str(opt("rho_s_fit", "within"))
     if estimator not in ESTIMATORS:
         raise ValueError(f"albedo option rho_s_fit={estimator!r}: must be one of {ESTIMATORS}")
-    for name, v in (("percentile", q), ("refine_percentile", q_refine)):
-        if not 0.0 < v < 1.0:
-            raise ValueError(f"albedo option {name}={v}: must be between 0 and 1")
+    if not 0.0 < q < 1.0:
+        raise ValueError(f"albedo option percentile={q}: must be between 0 and 1")
+    if not 0.0 <= trim <= 0.5:
+        raise ValueError(f"albedo option refine_trim={trim}: must be between 0 and 0.5")
     every = int(opt("checkpoint_every", 20))
     labels = np.asarray(refl.labels, np.int32)
     alpha = np.asarray(refl.alpha, np.float32)
@@ -176,7 +184,9 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     frames = _Frames(ctx, geo, float(opt("min_cos", 0.3)))
     D = np.asarray(integ.diffuse(frames.N), np.float32)
     n_total = sum(1 for fr in ctx.source.frames(STAGE, ("rgb",)))
-    passes = ["rho_d", "rho_s"] + ["rho_d", "rho_s"] * refine
+    # A robust rho_s pass comes before the first refinement: that rho_s sets what the refined
+    # rho_d takes out, and the first rho_s, with no model to weigh against, is not robust.
+    passes = ["rho_d", "rho_s"] + (["rho_s"] if refine and robust_k > 0 else []) + ["rho_d", "rho_s"] * refine
 
     ck = ctx.checkpoint or {}
     if "sy" in ck and any(name not in ck for name in RhoSSums.__dataclass_fields__):
@@ -243,7 +253,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                 add_pending()
                 t_preview = time.monotonic()
                 if kind == "rho_d":
-                    r, _ = hist.percentile(q_refine if with_spec else q)
+                    r, _ = hist.trimmed_mean(trim) if with_spec else hist.percentile(q)
                     preview = {"rho_d": r, "colour": np.clip(r * D, 0, None).astype(np.float32)}
                 else:
                     rs = sums.solve(estimator, labels)[0]
@@ -257,7 +267,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                            f"frame {state['done_in_pass']}/{n_total}", preview)
         add_pending()
         if kind == "rho_d":
-            rho_d, seen = hist.percentile(q_refine if with_spec else q)
+            rho_d, seen = hist.trimmed_mean(trim) if with_spec else hist.percentile(q)
         else:
             rho_s = sums.solve(estimator, labels)[0]
         state["pass"] += 1
