@@ -268,3 +268,10 @@ def test_split_units_partition_the_nodes_leaves():
     # Each unit is the largest that fits: its parent holds more than the cap.
     parent = {int(c): p for p in range(tree.n_nodes) for c in (tree.left[p], tree.right[p]) if c >= 0}
     assert all(size[parent[int(u)]] > 100 for u in units if int(u) not in nodes)
+
+
+def test_cut_config_refuses_unknown_choices():
+    for bad, field in (({"alpha_fit": "median"}, "alpha_fit"), ({"pool": "some"}, "pool"),
+                       ({"unreliable": "guess"}, "unreliable")):
+        with pytest.raises(ValueError, match=field):
+            brdf_cut.CutConfig(**bad)

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from appfusion.core.brdf import hbsab, sim51
-from appfusion.core.brdf.fit import FitConfig, diffuse_level, fit, fit_many
+from appfusion.core.brdf.fit import FitConfig, diffuse_level, fit, fit_many, fit_shared_alpha
 from appfusion.core.brdf.ward import ward_brdf
 
 RES = 32
@@ -94,3 +94,40 @@ def test_clipped_samples_are_censored_not_dropped():
     unmarked = fit(buf.at[:, hbsab.WS:].set(0.0), cfg)
     assert bool(censored["ok"]) and abs(float(censored["alpha"]) - alpha) / alpha < 0.03
     assert (float(unmarked["alpha"]) - alpha) / alpha > 0.2
+
+
+def _node_buffer(alpha, rho_d, rho_s, min_half_deg, seed, rel_noise=0.0, n=60_000):
+    """One node of a material, (E, NCH): it sees its lobe only farther than min_half_deg from
+    its normal (a node off the highlight sees the tail), with its own diffuse and scale."""
+    rng = np.random.default_rng(seed)
+    wi, wo = sim51.random_pairs(rng, 4 * n, 0.5, 0.075)
+    h = wi + wo
+    keep = h[:, 2] / np.linalg.norm(h, axis=1) < np.cos(np.radians(min_half_deg))
+    wi, wo = wi[keep][:n], wo[keep][:n]
+    val = np.asarray(ward_brdf(rho_d, rho_s, jnp.float32(alpha), jnp.asarray(wi), jnp.asarray(wo)))
+    val = val * (1.0 + rel_noise * rng.normal(size=len(val))).astype(np.float32)
+    s = hbsab.update(jnp.asarray(hbsab.empty(1, RES)), jnp.zeros(len(val), jnp.int32), jnp.asarray(wi),
+                     jnp.asarray(wo), jnp.asarray(val), jnp.ones(len(val), bool), res=RES, min_cos=0.15,
+                     saturated=jnp.zeros(len(val), bool))
+    return np.asarray(s[0])
+
+
+def test_shared_alpha_is_exact_where_the_pooled_buffer_is_not_a_lobe():
+    cfg = FitConfig(w_min=5.0, diffuse="fit", bistatic=True)
+    for alpha in (0.1, 0.3):
+        nodes = np.stack([_node_buffer(alpha, 0.2, 0.2, 0, 1), _node_buffer(alpha, 0.35, 0.2, 12, 2),
+                          _node_buffer(alpha, 0.5, 0.2, 20, 3)])
+        pooled = float(fit(jnp.asarray(nodes.sum(0)), cfg)["alpha"])
+        shared, sigma = fit_shared_alpha(nodes, pooled, cfg)
+        assert abs(pooled / alpha - 1) > 0.04          # three diffuse levels under one lobe
+        assert abs(shared / alpha - 1) < 0.005 and sigma < 0.01 * alpha
+
+
+def test_shared_alpha_with_noise_and_other_scales():
+    cfg = FitConfig(w_min=5.0, diffuse="fit", bistatic=True)
+    nodes = np.stack([_node_buffer(0.5, 0.2, 0.2, 0, 1, 0.3), _node_buffer(0.5, 0.5, 0.1, 12, 2, 0.3),
+                      _node_buffer(0.5, 0.35, 0.3, 20, 3, 0.3), np.zeros_like(_node_buffer(0.5, 0.2, 0.2, 0, 4))])
+    pooled = float(fit(jnp.asarray(nodes.sum(0)), cfg)["alpha"])
+    shared, sigma = fit_shared_alpha(nodes, pooled, cfg)      # an empty node costs nothing
+    assert abs(pooled / 0.5 - 1) > 0.1
+    assert abs(shared / 0.5 - 1) < 0.01 and 0 < sigma < 0.02

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import hbsab, kmeans
-from .fit import FitConfig, diffuse_level, fit_batch, fit_many, fit_many_from
+from .fit import FitConfig, diffuse_level, fit_batch, fit_many, fit_many_from, fit_shared_alpha
 from .ward import ward_retro
 
 
@@ -53,6 +53,12 @@ class CutConfig:
     pool: which nodes' buffers a cluster's fit pools, "all" or "reliable"
     (unreliable nodes add little highlight and may be mislabelled; with fit features also
     reliable nodes farther than pool_tol from their centre, which straddle materials);
+    alpha_fit: how a cluster's alpha is fitted, "pooled" (its pooled buffer's fit) or
+    "shared" (one alpha for its pooled cut nodes, each with its own scale and diffuse
+    level, :func:`.fit.fit_shared_alpha`; for clusters whose pooled alpha is at least
+    shared_min_alpha: a lobe about as narrow as an entry is resolved by the pooled
+    buffer, and each node alone reads it broad; in a refresh with ``restart`` only, the
+    stage's last: it costs 0.1-0.6 s, and the live refreshes show the pooled alpha);
     restarts, iters:
     k-means seeds and Lloyd iterations of a fresh clustering; seed: its PRNG seed.
     """
@@ -72,6 +78,8 @@ class CutConfig:
     confident_chi: float = 20.0
     pool: str = "reliable"
     pool_tol: float = 0.2
+    alpha_fit: str = "shared"
+    shared_min_alpha: float = 0.06
     vote: int = 12
     restarts: int = 4
     iters: int = 25
@@ -86,6 +94,8 @@ class CutConfig:
             raise ValueError("CutConfig.unreliable='profile' compares the clusters' fitted lobes: it needs features='fit'")
         if self.pool not in ("all", "reliable"):
             raise ValueError(f"CutConfig.pool={self.pool!r}: must be 'all' or 'reliable'")
+        if self.alpha_fit not in ("pooled", "shared"):
+            raise ValueError(f"CutConfig.alpha_fit={self.alpha_fit!r}: must be 'pooled' or 'shared'")
         if self.features not in ("buffer", "fit"):
             raise ValueError(f"CutConfig.features={self.features!r}: must be 'buffer' or 'fit'")
         if not 0.0 < float(self.min_coverage) <= 1.0:
@@ -523,8 +533,9 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
 
     Warm-starts k-means from ``prev``'s centres when it has the same k, and the quick fits
     of the nodes that were in its cut from theirs (unless ``restart``: then every fit starts
-    cold, so the result depends on the buffers alone), and keeps its label colours where
-    the clusters overlap.
+    cold, so the result depends on the buffers alone, and the clusters' alphas are the
+    shared fits of ``cfg.alpha_fit``), and keeps its label colours where the clusters
+    overlap.
     """
     messages: list[str] = []
     res = int(round(leaf_sums.shape[1] ** 0.5))
@@ -639,13 +650,18 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     else:
         r = fit_clusters(leaf_sums, weights, fit_cfg, leaf_diffuse)
     ok = r["ok"].astype(bool) & (n_rel > 0)
+    alpha, alpha_sigma = r["alpha"].astype(np.float32), r["alpha_sigma"].astype(np.float32)
+    if cfg.alpha_fit == "shared" and restart:
+        for j in np.flatnonzero(ok & (alpha >= cfg.shared_min_alpha)):
+            nodes = np.flatnonzero(node_w[:, j] > 0)
+            alpha[j], alpha_sigma[j] = fit_shared_alpha(cut_sums[nodes], float(alpha[j]), fit_cfg)
     for j in np.flatnonzero(~ok):
         nodes = cut[leaf_label[tree.leaf_lo[cut]] == j]
         if len(nodes) and n_rel > 0:
             messages.append(f"cluster {j}: too few IR samples to fit alpha ({int(r['n_samples'][j])} entries); "
                             f"scan the region {_where(tree, nodes)} from more directions")
     return Clusters(labels=leaf_label[tree.leaf_of_point], leaf_label=leaf_label, k=k,
-                    alpha=r["alpha"].astype(np.float32), alpha_sigma=r["alpha_sigma"].astype(np.float32),
+                    alpha=alpha, alpha_sigma=alpha_sigma,
                     rms=r["rms"].astype(np.float32), rho_s=r["rho_s"].astype(np.float32),
                     diffuse=r["diffuse"].astype(np.float32), n_samples=r["n_samples"].astype(np.int64),
                     ok=ok, centres=c, centre_mask=m, cut=cut.astype(np.int32), cut_reliable=rel,

@@ -102,6 +102,24 @@ def _lobe_factors(cos_h: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     return jnp.maximum(1.0 - c2, 0.0) / c2, 1.0 / (4.0 * jnp.pi * jnp.sqrt(jnp.maximum(cos_h * cos_h, _EPS)))
 
 
+def _lobe(tan2: jnp.ndarray, root: jnp.ndarray, alpha) -> jnp.ndarray:
+    """f(alpha) from :func:`_lobe_factors` (s^2, E), at alpha (...) broadcast in front."""
+    inv_a2 = 1.0 / (alpha * alpha)
+    return jnp.exp(-tan2 * inv_a2) * inv_a2 * root
+
+
+def _scale_and_level(w: jnp.ndarray, f: jnp.ndarray, v: jnp.ndarray, rho_max) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Weighted least squares of v ~ d + rho f over the last axis (w, v (E,), f (..., E)):
+    rho in [0, rho_max] and d, each (...). rho and d enter linearly, so for a given lobe
+    shape they have a closed form."""
+    sff, sf, svf = fused_sums([w * f * f, w * f, w * v * f])
+    sv, s1 = jnp.sum(w * v), jnp.maximum(jnp.sum(w), 1e-30)
+    det = sff * s1 - sf * sf
+    rho = jnp.where(det > 0, (svf * s1 - sf * sv) / jnp.where(det > 0, det, 1.0), 0.0)
+    rho = jnp.clip(rho, 0.0, rho_max)
+    return rho, (sv - rho * sf) / s1
+
+
 def _fit_one(sums: jnp.ndarray, cfg: FitConfig, start: jnp.ndarray | None = None) -> dict[str, jnp.ndarray]:
     s = samples(sums, cfg)
     mask, low, w, v = s["mask"], s["low"], s["w"], s["v"]
@@ -110,10 +128,7 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig, start: jnp.ndarray | None = None
     q = s["q"] if cfg.bistatic else jnp.ones_like(v)
     # (s^2, E): the subsample axis leads, so its mean is a sum of rows.
     tan2, root = _lobe_factors(s["cos_h"].T)
-
-    def lobe(alpha):
-        inv_a2 = 1.0 / (alpha * alpha)
-        return jnp.exp(-tan2 * inv_a2) * inv_a2 * root
+    lobe = partial(_lobe, tan2, root)
 
     def model(p):
         """Model (E,) and its Jacobian as columns (alpha, rho_s, diffuse), each (E,); the
@@ -154,14 +169,10 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig, start: jnp.ndarray | None = None
         # they enter linearly.
         alpha_grid = jnp.asarray(np.geomspace(0.01, 1.5, cfg.grid), jnp.float32)
         f_grid = lobe(alpha_grid[:, None, None]).mean(1) * q
-        sff, sf, svf = fused_sums([w_two * f_grid * f_grid, w_two * f_grid, w_two * v * f_grid])
-        sv, s1 = jnp.sum(w_two * v), jnp.maximum(jnp.sum(w_two), 1e-30)
         if free:
-            det = sff * s1 - sf * sf
-            rho_g = jnp.where(det > 0, (svf * s1 - sf * sv) / jnp.where(det > 0, det, 1.0), 0.0)
-            rho_g = jnp.clip(rho_g, 0.0, rho_cap(alpha_grid))
-            d_g = (sv - rho_g * sf) / s1
+            rho_g, d_g = _scale_and_level(w_two, f_grid, v, rho_cap(alpha_grid))
         else:
+            sff, sf, svf = fused_sums([w_two * f_grid * f_grid, w_two * f_grid, w_two * v * f_grid])
             rho_g = jnp.clip((svf - d0 * sf) / jnp.maximum(sff, 1e-30), 0.0, rho_cap(alpha_grid))
             d_g = jnp.full_like(rho_g, d0)
         m_grid = d_g[:, None] + rho_g[:, None] * f_grid
@@ -229,3 +240,67 @@ def fit_batch(sums: np.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, np.nd
     pad = np.zeros((cap,) + tuple(sums.shape[1:]), np.float32)
     pad[:k] = sums
     return {name: np.asarray(v)[:k] for name, v in fit_many(jnp.asarray(pad), cfg).items()}
+
+
+SHARED_STEPS = 5      # reweightings of the censored bounds in a fixed-alpha fit
+SHARED_GRID = 9       # alphas per level of the shared fit's two-level search
+SHARED_RANGE = 1.6    # the first level spans alpha0 / this .. alpha0 * this
+
+
+def _cost_at_alpha(sums: jnp.ndarray, cfg: FitConfig, alpha: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """One buffer (E, NCH) at a fixed alpha: the weighted cost of its best own scale and
+    level (v ~ d + rho f, rho >= 0), the censored samples as bounds (reweighted
+    SHARED_STEPS times: a bound counts while the model is below it), and the entries that
+    count. A buffer with no samples costs 0."""
+    s = samples(sums, cfg)
+    mask, low, w, v = s["mask"], s["low"], s["w"], s["v"]
+    q = s["q"] if cfg.bistatic else jnp.ones_like(v)
+    tan2, root = _lobe_factors(s["cos_h"].T)
+    f = _lobe(tan2, root, alpha).mean(0) * q
+    wa = jnp.where(mask, w, 0.0)
+    for _ in range(SHARED_STEPS + 1):
+        rho, d = _scale_and_level(wa, f, v, jnp.inf)
+        m = d + rho * f
+        wa = jnp.where(mask | (low & (m < v)), w, 0.0)
+    return jnp.sum(wa * (v - m) ** 2), jnp.sum(wa > 0)
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _shared_costs(sums: jnp.ndarray, alphas: jnp.ndarray, cfg: FitConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Summed over buffers (L, E, NCH): cost and counted entries at each alpha (G,), each (G,)."""
+    c, n = jax.vmap(lambda a: jax.vmap(lambda b: _cost_at_alpha(b, cfg, a))(sums))(alphas)
+    return c.sum(1), n.sum(1)
+
+
+def fit_shared_alpha(sums: np.ndarray, alpha0: float, cfg: FitConfig = FitConfig()) -> tuple[float, float]:
+    """One alpha for several buffers (L, E, NCH) of one material, each with its own scale and
+    diffuse level: the alpha of least summed cost (:func:`_cost_at_alpha`), searched on a log
+    grid of SHARED_GRID alphas over alpha0 / SHARED_RANGE .. alpha0 * SHARED_RANGE, then as
+    many around the best, then a parabola through the best three. Returns (alpha,
+    alpha_sigma), the sigma from the cost's curvature in log alpha scaled by the residual
+    variance per entry (1 + 2 L parameters).
+
+    Pooling the buffers first (:func:`fit` of their sum) lets one level and scale stand for
+    all, and where those differ between the buffers (the diffuse albedo varies inside a
+    material, a node sees only the tail of its lobe) the pooled shape is not a Ward lobe:
+    docs/reflectometry.md has the figures.
+    """
+    L = len(sums)
+    cap = 1 << max(0, int(np.ceil(np.log2(max(L, 1)))))
+    pad = np.zeros((cap,) + tuple(sums.shape[1:]), np.float32)
+    pad[:L] = sums
+    pad = jnp.asarray(pad)
+    lo, hi = np.log(alpha0 / SHARED_RANGE), np.log(alpha0 * SHARED_RANGE)
+    for _ in range(2):
+        x = np.linspace(lo, hi, SHARED_GRID)
+        c, n = (np.asarray(t, np.float64) for t in _shared_costs(pad, jnp.asarray(np.exp(x), jnp.float32), cfg))
+        i = int(np.clip(np.argmin(c), 1, SHARED_GRID - 2))
+        lo, hi = x[i - 1], x[i + 1]
+    h = x[1] - x[0]
+    y0, y1, y2 = c[i - 1:i + 2]
+    curv = (y0 - 2 * y1 + y2) / (h * h)
+    t = float(np.clip(0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), -1.0, 1.0)) if curv > 0 else 0.0
+    alpha = float(np.exp(x[i] + t * h))
+    var = c.min() / max(float(n[i]) - (1 + 2 * L), 1.0)
+    sigma = alpha * float(np.sqrt(2.0 * var / curv)) if curv > 0 else float("inf")
+    return float(np.clip(alpha, ALPHA_MIN, ALPHA_MAX)), sigma
