@@ -4,6 +4,9 @@ The user paints a set of points into a cluster. The clusters losing or gaining p
 are refitted from the BRDF cut's leaf buffers kept in the ReflectanceResult: each
 cluster's pooled buffer is the sum of its leaves' buffers, a leaf split between clusters
 counting for each in proportion to its points there (its samples cannot be told apart).
+The refit is the pooled buffer's fit: the stage's final alphas come from the shared fit over
+the cut's nodes (``CutConfig.alpha_fit``), which a leaf split between clusters does not
+fit into, so an affected cluster's alpha may move by a few percent on top of the change.
 """
 from __future__ import annotations
 
