@@ -32,6 +32,9 @@ from appfusion.core.shading.integrator import make_integrator
 from appfusion.core.shading.procedural_env import office
 
 C = np.array([0.0, 0.0, 0.07])
+# Frames in each timed run of pass 2: the first frame's registration and the last one's S
+# have nothing to overlap with, so a short run reads slow (3 frames: about 1.5 ms more).
+PASS2_RUN = 10
 R_SPHERE = 0.07
 
 
@@ -101,7 +104,7 @@ def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(RHO_
     """Wall and CPU ms of one frame's registration + calibration and histogram update (pass 1),
     and per (integrator, budget) of draw + S + sums alone ("pass2_parts", the registration
     excluded) and of a pass-2 frame as the stage pipelines it ("pass2", each of ``reps``
-    runs of ``reps`` frames, per frame)."""
+    runs of PASS2_RUN frames, per frame)."""
     pts, nrm, T, meta, depth, rgb = _scene(n_points)
     src = types.SimpleNamespace(meta=meta)
     geo = types.SimpleNamespace(points_board=pts, normals_board=nrm, frame_ids=np.array([0]), T_board_depth=T[None])
@@ -129,7 +132,7 @@ def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(RHO_
             def frames():
                 # the stage's order: register frame k, add frame k-1's sums, draw frame k
                 pending = None
-                for k in range(reps):
+                for k in range(PASS2_RUN):
                     got = fr.samples(d_fr, c_fr)
                     if pending is not None:
                         add_rho_s(sums, pending, labels, D, rho_d, None, 0.0)
@@ -138,7 +141,7 @@ def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(RHO_
 
             r["pass2_parts"][(name, budget)] = _runs_ms(parts, reps)
             wall, cpu = _runs_ms(frames, reps)
-            r["pass2"][(name, budget)] = ([t / reps for t in wall], [t / reps for t in cpu])
+            r["pass2"][(name, budget)] = ([t / PASS2_RUN for t in wall], [t / PASS2_RUN for t in cpu])
     return r
 
 
