@@ -58,7 +58,9 @@ class CutConfig:
     level, :func:`.fit.fit_shared_alpha`; for clusters whose pooled alpha is at least
     shared_min_alpha: a lobe about as narrow as an entry is resolved by the pooled
     buffer, and each node alone reads it broad; in a refresh with ``restart`` only, the
-    stage's last: it costs 0.1-0.6 s, and the live refreshes show the pooled alpha);
+    stage's last: it adds 45-60 ms to a 60-70 ms refresh on the saved full sessions, and
+    about 1.5 s of compiling per new power of two of pooled nodes, so the live refreshes
+    show the pooled alpha);
     restarts, iters:
     k-means seeds and Lloyd iterations of a fresh clustering; seed: its PRNG seed.
     """
