@@ -131,3 +131,5 @@ def test_shared_alpha_with_noise_and_other_scales():
     shared, sigma = fit_shared_alpha(nodes, pooled, cfg)      # an empty node costs nothing
     assert abs(pooled / 0.5 - 1) > 0.1
     assert abs(shared / 0.5 - 1) < 0.01 and 0 < sigma < 0.02
+    # buffers with no samples do not tell alphas apart: the start comes back, undetermined
+    assert fit_shared_alpha(np.zeros_like(nodes[:2]), 0.3, cfg) == (0.3, float("inf"))

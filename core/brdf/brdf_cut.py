@@ -655,8 +655,9 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     alpha, alpha_sigma = r["alpha"].astype(np.float32), r["alpha_sigma"].astype(np.float32)
     if cfg.alpha_fit == "shared" and restart:
         for j in np.flatnonzero(ok & (alpha >= cfg.shared_min_alpha)):
-            nodes = np.flatnonzero(node_w[:, j] > 0)
-            alpha[j], alpha_sigma[j] = fit_shared_alpha(cut_sums[nodes], float(alpha[j]), fit_cfg)
+            a, sigma = fit_shared_alpha(cut_sums[np.flatnonzero(node_w[:, j] > 0)], float(alpha[j]), fit_cfg)
+            if np.isfinite(sigma):      # else the pooled fit's stands
+                alpha[j], alpha_sigma[j] = a, sigma
     for j in np.flatnonzero(~ok):
         nodes = cut[leaf_label[tree.leaf_lo[cut]] == j]
         if len(nodes) and n_rel > 0:

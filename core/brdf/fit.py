@@ -278,7 +278,8 @@ def fit_shared_alpha(sums: np.ndarray, alpha0: float, cfg: FitConfig = FitConfig
     grid of SHARED_GRID alphas over alpha0 / SHARED_RANGE .. alpha0 * SHARED_RANGE, then as
     many around the best, then a parabola through the best three. Returns (alpha,
     alpha_sigma), the sigma from the cost's curvature in log alpha scaled by the residual
-    variance per entry (1 + 2 L parameters).
+    variance per entry (1 + 2 L parameters); (alpha0, inf) when the cost does not curve up
+    around its least value (the buffers do not tell alphas apart).
 
     Pooling the buffers first (:func:`fit` of their sum) lets one level and scale stand for
     all, and where those differ between the buffers (the diffuse albedo varies inside a
@@ -299,8 +300,9 @@ def fit_shared_alpha(sums: np.ndarray, alpha0: float, cfg: FitConfig = FitConfig
     h = x[1] - x[0]
     y0, y1, y2 = c[i - 1:i + 2]
     curv = (y0 - 2 * y1 + y2) / (h * h)
-    t = float(np.clip(0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), -1.0, 1.0)) if curv > 0 else 0.0
+    if not curv > 0:
+        return float(alpha0), float("inf")
+    t = float(np.clip(0.5 * (y0 - y2) / (y0 - 2 * y1 + y2), -1.0, 1.0))
     alpha = float(np.exp(x[i] + t * h))
     var = c.min() / max(float(n[i]) - (1 + 2 * L), 1.0)
-    sigma = alpha * float(np.sqrt(2.0 * var / curv)) if curv > 0 else float("inf")
-    return float(np.clip(alpha, ALPHA_MIN, ALPHA_MAX)), sigma
+    return float(np.clip(alpha, ALPHA_MIN, ALPHA_MAX)), alpha * float(np.sqrt(2.0 * var / curv))
