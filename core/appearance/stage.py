@@ -32,9 +32,9 @@ bias does not reach it; "pooled" is the paper's eq. 8 with rho_d fixed.
 Per frame in pass 2 at most ``rho_s_samples`` (default RHO_S_SAMPLES = 1024) visible points,
 drawn at random with the frame index as seed and shared evenly between the clusters in view
 (``per_cluster_draw``), are evaluated, so the integrator's cost per frame is fixed; eq. 8's
-sums stay unbiased. 1024 instead of 4096 moves rho_s by at most 0.7 points on the saved
-three-materials and Fig. 7 sessions and keeps the frame near 10 ms. D is evaluated once per
-point.
+sums stay unbiased. The frame costs 7-8 ms at 1024 and 16 ms at 4096 (bench_appearance); with
+the within-point rho_s, 4096 moves Fig. 7's down-facing alpha 0.22 cluster from 44.8 to 37.0 %
+and the other clusters by at most 2 points (docs/accuracy.md). D is evaluated once per point.
 
 Options (``Settings.options["albedo"]``): rho_s_samples, rho_s_fit, refine, percentile (default
 0.1, the paper's), refine_trim, robust_k, min_cos (grazing samples rejected, default 0.3), checkpoint_every
