@@ -24,7 +24,8 @@ import numpy as np
 
 from appfusion.core.appearance.rho_d import RhoDHistogram
 from appfusion.core.appearance.rho_s import RhoSSums
-from appfusion.core.appearance.stage import RHO_S_SAMPLES, _Frames, add_rho_s, rho_s_draw, run_albedo
+from appfusion.core.appearance.stage import (DRAW_FILL, RHO_S_SAMPLES, _Frames, add_rho_s, even_rates, rho_s_draw,
+                                             run_albedo)
 from appfusion.core.frames import Frame
 from appfusion.core.recording.writer import default_meta
 from appfusion.core.session import Settings, StageContext
@@ -125,8 +126,11 @@ def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(RHO_
         integ = make_integrator(name, office(128), np.float32([0.05, 0.2, 0.5]))
         sums = RhoSSums.empty(3, n_points)
         for budget in budgets:
+            # the stage's rates for a pass 1 of frames like this one
+            rates = even_rates(np.bincount(labels[idx], minlength=3), DRAW_FILL * budget)
+
             def parts():
-                add_rho_s(sums, rho_s_draw(fr, integ, idx, L, eye, 1, seen, labels, D, rho_d, budget),
+                add_rho_s(sums, rho_s_draw(fr, integ, idx, L, eye, 1, seen, labels, D, rho_d, rates, budget),
                           labels, D, rho_d, None, 0.0)
 
             def frames():
@@ -136,7 +140,7 @@ def measure_frame(n_points: int, reps: int, integrators=("fast",), budgets=(RHO_
                     got = fr.samples(d_fr, c_fr)
                     if pending is not None:
                         add_rho_s(sums, pending, labels, D, rho_d, None, 0.0)
-                    pending = rho_s_draw(fr, integ, got[0], got[1], got[2], k, seen, labels, D, rho_d, budget)
+                    pending = rho_s_draw(fr, integ, got[0], got[1], got[2], k, seen, labels, D, rho_d, rates, budget)
                 add_rho_s(sums, pending, labels, D, rho_d, None, 0.0)
 
             r["pass2_parts"][(name, budget)] = _runs_ms(parts, reps)

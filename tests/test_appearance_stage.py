@@ -4,7 +4,8 @@ import types
 import numpy as np
 import pytest
 
-from appfusion.core.appearance.stage import AlbedoResult, per_cluster_draw, run_albedo
+from appfusion.core.appearance.stage import (AlbedoResult, even_rates, fill_level, per_cluster_draw, rho_s_draw,
+                                             run_albedo)
 from appfusion.core.frames import Frame
 from appfusion.core.recording.writer import default_meta
 from appfusion.core.session import Settings, StageContext
@@ -145,3 +146,33 @@ def test_per_cluster_draw_fills_clusters_evenly():
     assert set(pick[labels[pick] == 0]) == set(big[np.argsort(prio[big])[:11]])
     # other priorities draw a different subset of the large cluster
     assert set(pick) != set(per_cluster_draw(labels, 30, np.random.default_rng(4).random(len(labels))))
+
+
+def test_fill_level_and_even_rates():
+    assert fill_level(np.array([10, 100, 1000]), 300) == pytest.approx(190.0)   # 10 + 100 + 190
+    assert fill_level(np.array([10, 20]), 100) == 20.0                          # everything fits
+    assert fill_level(np.zeros(0), 5) == 0.0
+    # a frame of average make-up draws the budget: the small cluster whole, the others evenly
+    rates = even_rates(np.array([10.0, 100.0, 1000.0, 0.0]), 300)
+    assert np.allclose(rates, [1.0, 1.0, 190 / 1000, 0.0])
+    assert np.isclose((rates * [10, 100, 1000, 0]).sum(), 300)
+
+
+def test_rho_s_draws_at_one_rate_per_cluster_whatever_the_frame_shows():
+    # A fixed share of each cluster in every frame, not a fixed count: frames that show little
+    # of a cluster (grazing views of it) would otherwise weigh most in its rho_s.
+    n = 5000
+    frames = types.SimpleNamespace(N=np.tile(np.float32([0, 0, 1]), (n, 1)),
+                                   view_dirs=lambda i, eye: np.tile(np.float32([0, 0, 1]), (len(i), 1)))
+    integ = types.SimpleNamespace(specular=lambda nn, ww, cc: np.zeros((len(nn), 3), np.float32))
+    labels = (np.arange(n) % 2).astype(np.int32)
+    seen, D, rho_d = np.ones(n, bool), np.ones((n, 3), np.float32), np.zeros((n, 3), np.float32)
+    rates = even_rates(np.array([250.0, 250.0]), 100)                     # 0.2 of each cluster
+    drawn = []
+    for m, seed in ((200, 1), (2000, 2)):                                 # a frame showing 10x more
+        idx = np.arange(m)
+        d = rho_s_draw(frames, integ, idx, np.ones((m, 3), np.float32), np.zeros(3, np.float32), seed,
+                       seen, labels, D, rho_d, rates, 100)
+        drawn.append(len(d.i))
+        assert np.all(np.isin(d.i, idx)) and len(np.unique(d.i)) == len(d.i)
+    assert 25 < drawn[0] < 60 and drawn[1] == 100      # 0.2 x 200; 0.2 x 2000, capped at the budget

@@ -29,12 +29,14 @@ rho_s is the "within" estimate by default (option ``rho_s_fit``; :mod:`.rho_s`):
 each point's radiance changes with the view, with rho_d free per point, so that rho_d's
 bias does not reach it; "pooled" is the paper's eq. 8 with rho_d fixed.
 
-Per frame in pass 2 at most ``rho_s_samples`` (default RHO_S_SAMPLES = 1024) visible points,
-drawn at random with the frame index as seed and shared evenly between the clusters in view
-(``per_cluster_draw``), are evaluated, so the integrator's cost per frame is fixed; eq. 8's
-sums stay unbiased. The frame costs 7-8 ms at 1024 and 16 ms at 4096 (bench_appearance); with
-the within-point rho_s, 4096 moves Fig. 7's down-facing alpha 0.22 cluster from 44.8 to 37.0 %
-and the other clusters by at most 2 points (docs/accuracy.md). D is evaluated once per point.
+Per frame in pass 2 each visible point is drawn with its cluster's rate (``even_rates``: the
+share that makes pass 1's average frame draw DRAW_FILL of ``rho_s_samples``, default
+RHO_S_SAMPLES = 1024, the clusters as evenly filled as their sizes allow), with the frame
+index as seed, at most ``rho_s_samples`` in a frame; S is evaluated for those only, so the
+integrator's cost per frame is bounded. A rate, not a count: a fixed count per frame weighs most the frames that show
+little of a cluster, the grazing views of it, where the samples change least with the view;
+on the saved Fig. 7 session its down-facing alpha 0.22 cluster read rho_s 44.8 % low with 1024
+a frame and 25.2 % with the rate (docs/accuracy.md). D is evaluated once per point.
 
 Options (``Settings.options["albedo"]``): rho_s_samples, rho_s_fit, refine, percentile (default
 0.1, the paper's), refine_trim, robust_k, min_cos (grazing samples rejected, default 0.3), checkpoint_every
@@ -60,6 +62,10 @@ from .rho_s import ESTIMATORS, MIN_WITHIN_POINTS, RhoSSums, biweight
 
 STAGE = "albedo"
 RHO_S_SAMPLES = 1024
+# The rates make pass 1's average frame draw this share of the per-frame budget, which caps
+# every frame (S in one block of it): a frame showing a third more than the average still
+# draws at the rates, and only busier ones are cut back.
+DRAW_FILL = 0.75
 # The live preview (a percentile over the whole histogram: ~0.1 s at 100k points) is spaced to
 # take at most this share of the time; it never changes the result.
 PREVIEW_SHARE = 0.2
@@ -189,8 +195,9 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     passes = ["rho_d", "rho_s"] + (["rho_s"] if refine and robust_k > 0 else []) + ["rho_d", "rho_s"] * refine
 
     ck = ctx.checkpoint or {}
-    if "sy" in ck and any(name not in ck for name in RhoSSums.__dataclass_fields__):
-        ctx.warn("albedo: the checkpoint predates the per-point rho_s sums; the stage starts again")
+    if "sy" in ck and any(name not in ck for name in (*RhoSSums.__dataclass_fields__, "cluster_counts")):
+        ctx.warn("albedo: the checkpoint predates the per-point rho_s sums or the per-cluster draw rates; "
+                 "the stage starts again")
         ck = {}
     state = {"pass": int(ck.get("pass", 0)), "next_frame": int(ck.get("next_frame", 0)),
              "n_saturated": int(ck.get("n_saturated", 0)), "n_no_reference": int(ck.get("n_no_reference", 0)),
@@ -201,11 +208,13 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     rho_d = ck.get("rho_d", np.zeros((n_pts, 3), np.float32))
     seen = ck.get("seen_mask", np.zeros(n_pts, bool)).astype(bool)
     rho_s = ck.get("rho_s", np.zeros((len(alpha), 3), np.float32))
+    # pass 1's registered samples per cluster: the rates of the rho_s draws (even_rates)
+    cluster_counts = ck.get("cluster_counts", np.zeros(len(alpha), np.int64)).astype(np.int64)
 
     def save():
         # Copies: the running arrays keep changing in place after the checkpoint is taken.
         arrays = {"counts": hist.counts, "seen": hist.seen, **sums.arrays, "rho_d": rho_d, "seen_mask": seen,
-                  "rho_s": rho_s}
+                  "rho_s": rho_s, "cluster_counts": cluster_counts}
         ctx.save_checkpoint({**state, **{k: np.array(v) for k, v in arrays.items()}})
 
     pending: list[RhoSDraw] = []    # the last pass-2 frame's draw, its S still computing
@@ -219,6 +228,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     while state["pass"] < len(passes):
         kind = passes[state["pass"]]
         with_spec = kind == "rho_d" and state["pass"] > 0
+        rates = even_rates(cluster_counts / max(state["n_frames"], 1), DRAW_FILL * budget)
         if state["done_in_pass"] == 0 and state["pass"] > 0:
             if kind == "rho_d":
                 hist = RhoDHistogram.empty(n_pts)
@@ -233,6 +243,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                     state["n_saturated"] += counts["saturated"]
                     state["n_no_reference"] += counts["no_reference"]
                     state["n_frames"] += 1
+                    cluster_counts += np.bincount(labels[idx], minlength=len(alpha))
                 if kind == "rho_d":
                     y = L
                     if with_spec:
@@ -244,7 +255,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                     # One frame behind: this frame's S computes while the next one registers.
                     add_pending()
                     pending.append(rho_s_draw(frames, integ, idx, L, eye, int(rgb_fr.i), seen, labels, D, rho_d,
-                                              budget))
+                                              rates, budget))
             state["next_frame"] = int(rgb_fr.i) + 1
             state["done_in_pass"] += 1
             frac = (state["pass"] + state["done_in_pass"] / max(n_total, 1)) / len(passes)
@@ -305,16 +316,23 @@ class RhoSDraw:
 
 
 def rho_s_draw(frames: _Frames, integ, idx: np.ndarray, L: np.ndarray, eye: np.ndarray, seed: int,
-               seen: np.ndarray, labels: np.ndarray, D: np.ndarray, rho_d: np.ndarray, budget: int) -> RhoSDraw:
+               seen: np.ndarray, labels: np.ndarray, D: np.ndarray, rho_d: np.ndarray, rates: np.ndarray,
+               budget: int) -> RhoSDraw:
     """One pass-2 frame's samples for the rho_s sums: of the frame's registered samples
     (idx (M,), L (M, 3), camera centre eye (3,)), those of points with a rho_d (seen (N,)
-    bool), at most ``budget`` drawn by :func:`per_cluster_draw` with priorities seeded by
-    ``seed`` (the frame index, so a resumed pass draws the same). labels (N,), D and rho_d
-    (N, 3) are per point. S is dispatched, not waited for: :func:`add_rho_s` waits.
+    bool), each drawn with its cluster's rate (rates (K,), :func:`even_rates`) by priorities
+    seeded by ``seed`` (the frame index, so a resumed pass draws the same); at most ``budget``
+    of them (:func:`per_cluster_draw`), so that S is one block of ``budget`` rows.
+    labels (N,), D and rho_d (N, 3) are per point. S is dispatched, not waited for:
+    :func:`add_rho_s` waits.
     """
     keep = np.flatnonzero(seen[idx])
     prio = np.random.default_rng(seed).random(len(keep))
-    keep = keep[per_cluster_draw(labels[idx[keep]], budget, prio)]
+    lab = labels[idx[keep]]
+    drawn = np.flatnonzero(prio < rates[lab])
+    if len(drawn) > budget:
+        drawn = drawn[per_cluster_draw(lab[drawn], budget, prio[drawn])]
+    keep = keep[drawn]
     i = idx[keep]
     return RhoSDraw(i, L[keep] - D[i] * rho_d[i],
                     _specular(integ, frames.N[i], frames.view_dirs(i, eye), labels[i], budget))
@@ -332,6 +350,27 @@ def add_rho_s(sums: RhoSSums, draw: RhoSDraw, labels: np.ndarray, D: np.ndarray,
         prev = rho_s_before[labels[i]] * S
         w = biweight(y - prev, D[i] * rho_d[i] + prev, robust_k)
     sums.add(labels[i], i, S, y, w)
+
+
+def fill_level(sizes: np.ndarray, budget: float) -> float:
+    """The level r >= 0 at which sum(min(sizes, r)) reaches ``budget`` for sizes (K,) >= 0 (the
+    largest size when all of them fit): filling the clusters as evenly as their sizes allow."""
+    s = np.sort(np.asarray(sizes, np.float64))
+    k = len(s)
+    if k == 0 or s.sum() <= budget:
+        return float(s[-1]) if k else 0.0
+    below = np.concatenate([[0.0], np.cumsum(s)[:-1]])         # the sizes under each s_j
+    j = int(np.searchsorted(below + s * (k - np.arange(k)), budget, side="right"))
+    return float((budget - below[j]) / (k - j))
+
+
+def even_rates(mean_counts: np.ndarray, budget: int) -> np.ndarray:
+    """Per cluster (K,), the share of its samples to draw in every frame so that a frame of
+    average make-up (mean_counts (K,) samples per frame) draws ``budget`` in all, the clusters
+    as evenly filled as their sizes allow (rate 1 for a cluster smaller than its share)."""
+    m = np.asarray(mean_counts, np.float64)
+    r = fill_level(m, budget)
+    return np.where(m > 0, np.minimum(m, r) / np.where(m > 0, m, 1.0), 0.0)
 
 
 def per_cluster_draw(labels: np.ndarray, budget: int, priority: np.ndarray) -> np.ndarray:
@@ -355,14 +394,12 @@ def per_cluster_draw(labels: np.ndarray, budget: int, priority: np.ndarray) -> n
     priority = np.asarray(priority)
     budget = max(int(budget), 0)
     sizes = np.bincount(labels) if len(labels) else np.zeros(0, np.int64)
-    # The largest level r with sum(min(size, r)) <= budget, by bisection over [0, max size].
-    lo, hi = 0, int(sizes.max(initial=0))
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if np.minimum(sizes, mid).sum() <= budget:
-            lo = mid
-        else:
-            hi = mid - 1
+    # The largest whole level r with sum(min(size, r)) <= budget (guarded against rounding).
+    lo = int(np.floor(fill_level(sizes, budget)))
+    while lo > 0 and np.minimum(sizes, lo).sum() > budget:
+        lo -= 1
+    while lo < sizes.max(initial=0) and np.minimum(sizes, lo + 1).sum() <= budget:
+        lo += 1
     take = np.minimum(sizes, lo)
     left = budget - int(take.sum())
     members, ranked = [], []
