@@ -91,3 +91,15 @@ def test_fuzz_pgm_reader(tmp_path_factory, junk):
     except ValueError:
         return
     assert img.dtype == np.uint16 and img.max() <= 2047
+
+
+def test_device_json_whose_registration_is_not_finite_is_refused_by_name(tmp_path):
+    # A const_shift of 1e308 (the importers' fuzz test found 1.7e307) makes the disparity model's b inf.
+    d = tmp_path / "fk"
+    write_fakenect(d, np.zeros((480, 640), np.uint16), np.zeros((480, 640, 3), np.uint8))
+    dev = json.loads((d / "device.json").read_text())
+    dev["const_shift"] = 1e308
+    (d / "device.json").write_text(json.dumps(dev))
+    with pytest.raises(ValueError, match="device.json"):
+        import_source(d, tmp_path / "fk.afrec")
+    assert not (tmp_path / "fk.afrec").exists()

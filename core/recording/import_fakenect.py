@@ -112,8 +112,12 @@ def import_fakenect(src: str | Path, out: str | Path, overwrite: bool = False, p
         d2d = reg["depth"]["disparity_to_depth"]
         kw = dict(disparity_a=d2d["a"], disparity_b=d2d["b"], depth_K=reg["depth"]["K"], ir_K=reg["ir"]["K"],
                   rgb_K=reg["rgb"]["K"], T_depth_rgb=reg["rgb"]["T_depth_rgb"])
-    meta = default_meta(device={"kind": "kinect-v1", "model": "unknown", "serial": "", "source": "fakenect"},
-                        rgb_encoding="rgb", rgb_transfer="linear", phases=[{"name": phase}], **kw)
+    try:
+        meta = default_meta(device={"kind": "kinect-v1", "model": "unknown", "serial": "", "source": "fakenect"},
+                            rgb_encoding="rgb", rgb_transfer="linear", phases=[{"name": phase}], **kw)
+    except ValueError as e:
+        # only device.json's numbers reach the metadata: e.g. a const_shift of 1e307 makes b inf
+        raise ValueError(f"{src / 'device.json'}: its registration gives no valid recording ({e})") from e
     meta["import"] = {"format": "fakenect", "source": str(src), "registration": "device.json" if reg else "defaults"}
     if reg is not None:
         meta["kinect_registration"] = reg["kinect_registration"]
