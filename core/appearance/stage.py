@@ -33,10 +33,11 @@ Per frame in pass 2 each visible point is drawn with its cluster's rate (``even_
 share that makes pass 1's average frame draw DRAW_FILL of ``rho_s_samples``, default
 RHO_S_SAMPLES = 1024, the clusters as evenly filled as their sizes allow), with the frame
 index as seed, at most ``rho_s_samples`` in a frame; S is evaluated for those only, so the
-integrator's cost per frame is bounded. A rate, not a count: a fixed count per frame weighs most the frames that show
-little of a cluster, the grazing views of it, where the samples change least with the view;
+integrator's cost per frame is bounded. A rate, not a count: a fixed count per frame weighs
+most the frames that show little of a cluster, the grazing views of it, where the samples
+change least with the view;
 on the saved Fig. 7 session its down-facing alpha 0.22 cluster read rho_s 44.8 % low with 1024
-a frame and 25.2 % with the rate (docs/accuracy.md). D is evaluated once per point.
+a frame and 29.9 % with the rate (docs/accuracy.md). D is evaluated once per point.
 
 Options (``Settings.options["albedo"]``): rho_s_samples, rho_s_fit, refine, percentile (default
 0.1, the paper's), refine_trim, robust_k, min_cos (grazing samples rejected, default 0.3), checkpoint_every
@@ -385,10 +386,11 @@ def per_cluster_draw(labels: np.ndarray, budget: int, priority: np.ndarray) -> n
     priority. Only selections are sorted (argpartition per cluster), not all M samples:
     3 full sorts of M = 30,000 cost 5 ms a frame.
 
-    Eq. 8 is a ratio of sums within a cluster, so a cluster's sampling rate in a frame only
-    reweights that frame's samples, never biases the fit; an even share keeps a small
-    cluster (a hoof, a handle) from getting a handful of samples per frame when the draw is
-    uniform over the whole frame.
+    An even share keeps a small cluster (a hoof, a handle) from getting a handful of samples
+    per frame when the draw is uniform over the whole frame. As a frame's whole draw it
+    reweights the frames (a cluster's share is the same whether the frame shows little or
+    much of it), which biased the within-point rho_s; the stage now draws at a rate per
+    cluster and uses this only to cut a busy frame back to its budget.
     """
     labels = np.asarray(labels)
     priority = np.asarray(priority)

@@ -232,14 +232,18 @@ def fit_many_from(sums: jnp.ndarray, start: jnp.ndarray, cfg: FitConfig = FitCon
     return jax.vmap(lambda s, p: _fit_one(s, cfg, p))(sums, start)
 
 
-def fit_batch(sums: np.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, np.ndarray]:
-    """:func:`fit_many` over (K, E, NCH) padded to a power of two (few compiles as K
-    changes); numpy outputs (K,)."""
+def _pow2_padded(sums: np.ndarray) -> jnp.ndarray:
+    """Buffers (K, E, NCH) with empty ones appended up to a power of two: few compiled
+    shapes as K changes, and an empty buffer fits nothing and costs nothing."""
     k = len(sums)
-    cap = 1 << max(0, int(np.ceil(np.log2(max(k, 1)))))
-    pad = np.zeros((cap,) + tuple(sums.shape[1:]), np.float32)
+    pad = np.zeros((1 << max(0, int(np.ceil(np.log2(max(k, 1))))),) + tuple(sums.shape[1:]), np.float32)
     pad[:k] = sums
-    return {name: np.asarray(v)[:k] for name, v in fit_many(jnp.asarray(pad), cfg).items()}
+    return jnp.asarray(pad)
+
+
+def fit_batch(sums: np.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, np.ndarray]:
+    """:func:`fit_many` over (K, E, NCH) padded to a power of two; numpy outputs (K,)."""
+    return {name: np.asarray(v)[:len(sums)] for name, v in fit_many(_pow2_padded(sums), cfg).items()}
 
 
 SHARED_STEPS = 5      # reweightings of the censored bounds in a fixed-alpha fit
@@ -287,10 +291,7 @@ def fit_shared_alpha(sums: np.ndarray, alpha0: float, cfg: FitConfig = FitConfig
     docs/reflectometry.md has the figures.
     """
     L = len(sums)
-    cap = 1 << max(0, int(np.ceil(np.log2(max(L, 1)))))
-    pad = np.zeros((cap,) + tuple(sums.shape[1:]), np.float32)
-    pad[:L] = sums
-    pad = jnp.asarray(pad)
+    pad = _pow2_padded(sums)
     lo, hi = np.log(alpha0 / SHARED_RANGE), np.log(alpha0 * SHARED_RANGE)
     for _ in range(2):
         x = np.linspace(lo, hi, SHARED_GRID)

@@ -116,7 +116,7 @@ def import_fakenect(src: str | Path, out: str | Path, overwrite: bool = False, p
         meta = default_meta(device={"kind": "kinect-v1", "model": "unknown", "serial": "", "source": "fakenect"},
                             rgb_encoding="rgb", rgb_transfer="linear", phases=[{"name": phase}], **kw)
     except ValueError as e:
-        # only device.json's numbers reach the metadata: e.g. a const_shift of 1e307 makes b inf
+        # only device.json's numbers reach the metadata: e.g. a const_shift of 1e308 makes b inf
         raise ValueError(f"{src / 'device.json'}: its registration gives no valid recording ({e})") from e
     meta["import"] = {"format": "fakenect", "source": str(src), "registration": "device.json" if reg else "defaults"}
     if reg is not None:
