@@ -149,3 +149,35 @@ def test_a_blob_on_something_in_front_of_a_circle_is_not_an_anchor():
     kept = view.anchors(markers, np.eye(4), T_board_depth, depth_m, K_DEPTH)
     assert sorted(kept.label) == [1, 2, 3]
     np.testing.assert_allclose(kept.point_world[:, :2], np.asarray(CENTERS_M)[kept.label], atol=1e-9)
+
+
+def test_a_turn_about_a_ball_is_found_from_two_circles_beside_its_highlight():
+    # A sweep that outruns the motion model leaves the pose behind by a turn about the ball
+    # on the board, which depth cannot see; two circles and the emitter's highlight on the
+    # ball (a bright blob, in front of the board) are all the IR image shows.
+    from appfusion.core.geometry.tracking import MarkerView, turn_to_circles, turned_about_board
+    from test_geometry_scene import CENTERS_M, render_depth, sphere_vertices_faces
+
+    ball_c, ball_r = np.array([0.0, 0.0, 0.06]), 0.06
+    T_true = orbit(8, 0.5, 35)[1]
+    depth_m = render_depth(Scene(meshes=[(*sphere_vertices_faces(ball_c, ball_r), (1, 1, 1))]).build(), T_true)
+    X = np.c_[np.asarray(CENTERS_M), np.zeros(4), np.ones(4)]
+    P = (np.linalg.inv(T_true) @ X.T).T
+    px = P[:, :2] / P[:, 2:3] * [K_IR[0, 0], K_IR[1, 1]] + K_IR[:2, 2]
+    front = np.linalg.inv(T_true) @ np.r_[ball_c + ball_r * (T_true[:3, 3] - ball_c) / np.linalg.norm(
+        T_true[:3, 3] - ball_c), 1.0]
+    glint = front[:2] / front[2] * [K_IR[0, 0], K_IR[1, 1]] + K_IR[:2, 2]
+    seen = np.argsort(P[:, 2])[:2]                  # the two nearest circles
+    view = MarkerView(np.vstack([px[seen], glint]), None, K_IR, np.eye(4))
+    T_behind = turned_about_board(np.eye(4), T_true, -14.0)
+    assert len(view.anchors(MARKERS, np.eye(4), T_behind, depth_m, K_DEPTH) or []) < 2
+    T_found, anchors = turn_to_circles(view, MARKERS, np.eye(4), T_behind, depth_m, K_DEPTH)
+    assert sorted(anchors.label) == sorted(seen)
+    # Within one step of the search (2 degrees) of the true pose, about the board's axis.
+    R = T_found[:3, :3].T @ T_true[:3, :3]
+    assert _angle_deg(R) <= 1.01
+    lever_m = np.linalg.norm(T_true[:2, 3])
+    assert np.linalg.norm(T_found[:3, 3] - T_true[:3, 3]) <= lever_m * np.radians(1.01)
+    # Nothing is found when no circle is there, only the highlight.
+    assert turn_to_circles(MarkerView(glint[None], None, K_IR, np.eye(4)), MARKERS, np.eye(4), T_behind,
+                           depth_m, K_DEPTH) is None

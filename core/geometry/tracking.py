@@ -7,8 +7,12 @@ starts (``relocalise.py``), since each phase is its own sweep and the geometry p
 may hold depth alone. Once the board is known, the circles seen in each same-instant
 IR or RGB image are matched to the board as the predicted pose places them and join
 the alignment as ray anchors (``icp.py``): they hold the turn about a ball's axis that
-depth cannot see, and stop drift. Lost frames are retried from the markers when they
-are in view, else from the last good pose.
+depth cannot see, and stop drift. When the circles are not where the motion puts them
+and too few are seen to give the board alone (a fast sweep; one or two circles beside
+the emitter's highlight on the ball), that turn is searched for (``turn_to_circles``):
+left to depth, the pose falls behind until a later board fix names the circles a
+quarter turn off. Lost frames are retried from the markers when they are in view, else
+from the last good pose.
 """
 from __future__ import annotations
 
@@ -166,6 +170,45 @@ def _points_cam(depth_m: np.ndarray, K: np.ndarray, step: int = 4) -> np.ndarray
     return np.stack([(u * step - K[0, 2]) / K[0, 0] * z, (v * step - K[1, 2]) / K[1, 1] * z, z], 1)
 
 
+# Turns about the board's vertical axis that turn_to_circles tries: a hand-held sweep that
+# a subsampled recording shows every ninth sensor frame moves about 10 degrees between frames.
+TURN_SEARCH_DEG = np.arange(-30.0, 30.5, 2.0)
+
+
+def turned_about_board(T_board_W: np.ndarray, T_world_cam: np.ndarray, deg: float) -> np.ndarray:
+    """T_world_cam (4, 4) carried ``deg`` degrees about the board's z axis through its origin."""
+    a = np.radians(deg)
+    Rz = np.eye(4)
+    Rz[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return np.linalg.inv(T_board_W) @ Rz @ T_board_W @ T_world_cam
+
+
+def turn_to_circles(view: MarkerView, markers_meta: dict, T_board_W: np.ndarray, T_world_depth: np.ndarray,
+                    depth_m: np.ndarray, K_depth: np.ndarray) -> tuple[np.ndarray, RayAnchors] | None:
+    """The pose T_world_depth (4, 4) turned about the board's vertical axis to where the most
+    circles match (ties: the smallest mean angle between their rays and the circles), with
+    those circles as anchors; None when no turn in TURN_SEARCH_DEG matches any.
+
+    That turn is the motion depth cannot see when the object is round about the board's
+    centre (a ball), so a sweep that outruns the motion model stays behind on it. Blobs
+    with something in front of the board (the emitter's highlight on the ball) never match
+    (``MarkerView.anchors``); a turn under 45 degrees cannot take one circle for another.
+    """
+    best, best_key = None, None
+    for deg in TURN_SEARCH_DEG:
+        T = turned_about_board(T_board_W, T_world_depth, float(deg))
+        a = view.anchors(markers_meta, T_board_W, T, depth_m, K_depth)
+        if a is None:
+            continue
+        T_cam_W = np.linalg.inv(T)
+        to_circle = a.point_world @ T_cam_W[:3, :3].T + T_cam_W[:3, 3] - a.origin_cam
+        cos = (to_circle * a.dir_cam).sum(1) / np.maximum(np.linalg.norm(to_circle, axis=1), 1e-12)
+        key = (-len(a), float(np.mean(np.arccos(np.clip(cos, -1.0, 1.0)))))
+        if best_key is None or key < best_key:
+            best, best_key = (T, a), key
+    return best
+
+
 def _quarter_turn_symmetric(centers_m) -> bool:
     C = np.asarray(centers_m, np.float64)
     R = C @ np.array([[0.0, 1.0], [-1.0, 0.0]])   # rotated by 90 degrees
@@ -260,6 +303,12 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
                     if T_seen is not None:
                         guess = np.linalg.inv(T_board_W) @ T_seen
                         anchors = view.anchors(meta["markers"], T_board_W, guess, depth_m, K)
+                if guess is None and (anchors is None or len(anchors) < 2) and len(view.centers_px):
+                    # Too few circles for a board of their own (one or two beside a highlight
+                    # on the ball): find the turn that brings them to where they are seen.
+                    turned = turn_to_circles(view, meta["markers"], T_board_W, T_pred, depth_m, K)
+                    if turned is not None and len(turned[1]) > (0 if anchors is None else len(anchors)):
+                        guess, anchors = turned
             res = kf.track(depth_m, guess, anchors=anchors)
             if res.ok and T_board_W is not None and 0 < len(board_Ts) < params.board_frames and view is not None:
                 T_bd = view.board(depth_m, meta, T_board_W @ res.T_world_cam, where)
