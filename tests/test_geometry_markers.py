@@ -181,3 +181,24 @@ def test_a_turn_about_a_ball_is_found_from_two_circles_beside_its_highlight():
     # Nothing is found when no circle is there, only the highlight.
     assert turn_to_circles(MarkerView(glint[None], None, K_IR, np.eye(4)), MARKERS, np.eye(4), T_behind,
                            depth_m, K_DEPTH) is None
+
+
+def test_a_board_far_from_the_prediction_is_refused_when_asked(scene):
+    # Blobs that are not circles (a glossy object's highlights) can make a board far from
+    # where the sweep is; no quarter-turn labelling brings a 60 degree tilt within 45.
+    from appfusion.core.geometry.tracking import MarkerView
+
+    T = orbit(10, 0.6, 45)[2]
+    circles = detect_circles(render_ir(scene, T))
+    view = MarkerView(np.array([c.center_px for c in circles]), np.array([c.area_px for c in circles]),
+                      K_IR, np.eye(4))
+    depth = render_depth(scene, T)
+    a = np.radians(60.0)
+    tilt = np.eye(4)
+    tilt[1:3, 1:3] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    hint = tilt @ T
+    T_any = view.board(depth, meta(), hint, "frame 3", predicted=False)
+    assert np.linalg.norm(T_any[:3, 3] - T[:3, 3]) < 0.003
+    assert view.board(depth, meta(), hint, "frame 3", predicted=False, max_turn_deg=45.0) is None
+    T_near = view.board(depth, meta(), T, "frame 3", predicted=False, max_turn_deg=45.0)
+    assert np.linalg.norm(T_near[:3, 3] - T[:3, 3]) < 0.003

@@ -130,7 +130,8 @@ def newton_depth(depth_m: np.ndarray, corner_tsdf: np.ndarray, corner_w: np.ndar
     return np.where(depth_m > 0, depth_m + dz, 0).astype(np.float32)
 
 
-def _rotation_deg(R: np.ndarray) -> float:
+def rotation_deg(R: np.ndarray) -> float:
+    """The angle of a rotation (3, 3), degrees."""
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
@@ -291,7 +292,7 @@ class KinectFusion:
         T_rel, fitness, rmse = fit["T"], fit["fitness"], fit["rmse_m"]
         T_new = T_prev @ T_rel
         step_m = float(np.linalg.norm(T_rel[:3, 3]))
-        step_deg = _rotation_deg(T_rel[:3, :3])
+        step_deg = rotation_deg(T_rel[:3, :3])
         reason = ""
         if fitness < self.p.min_fitness:
             reason = f"only {fitness:.0%} of the pixels fit the model"

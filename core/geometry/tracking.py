@@ -26,7 +26,7 @@ from ..calib.depth import intrinsics
 from ..kinect.decode import demosaic_grbg
 from ..session import Progress
 from .depth_scale import depth_metres_checked
-from .fusion import FusionParams, KinectFusion, RayAnchors
+from .fusion import FusionParams, KinectFusion, RayAnchors, rotation_deg
 from .markers import MarkerError, board_pose, detect_circles, match_circles, mean_rigid
 from .points import vertex_normals
 from .relocalise import relocalise_board
@@ -83,11 +83,12 @@ class MarkerView:
                    np.array([c.area_px for c in circles], np.float64), K_img, T_depth_img)
 
     def board(self, depth_m: np.ndarray, meta: dict, hint: np.ndarray | None, where: str,
-              predicted: bool = True):
+              predicted: bool = True, max_turn_deg: float | None = None):
         """T_board_depth (4, 4) from three or more circles and the depth map, or None.
 
         A hint (the expected T_board_depth) picks the labelling nearest to it; with
-        ``predicted``, only the circles it predicts are tried (the fast path while tracking)."""
+        ``predicted``, only the circles it predicts are tried (the fast path while tracking);
+        with ``max_turn_deg``, a board turned further than that from the hint is None."""
         centers = self.centers_px
         hint_img = None if hint is None else hint @ self.T_depth_img
         if hint_img is not None and predicted:
@@ -99,7 +100,10 @@ class MarkerView:
                             T_depth_img=self.T_depth_img, T_board_cam_hint=hint_img, frame=where)
         except MarkerError:
             return None
-        return bp.T_board_cam @ np.linalg.inv(self.T_depth_img)
+        T = bp.T_board_cam @ np.linalg.inv(self.T_depth_img)
+        if max_turn_deg is not None and hint is not None and rotation_deg(hint[:3, :3].T @ T[:3, :3]) > max_turn_deg:
+            return None
+        return T
 
     def anchors(self, markers_meta: dict, T_board_W: np.ndarray, T_world_depth: np.ndarray,
                 depth_m: np.ndarray | None = None, K_depth: np.ndarray | None = None,
@@ -169,6 +173,12 @@ def _points_cam(depth_m: np.ndarray, K: np.ndarray, step: int = 4) -> np.ndarray
     z = d[v, u]
     return np.stack([(u * step - K[0, 2]) / K[0, 0] * z, (v * step - K[1, 2]) / K[1, 1] * z, z], 1)
 
+
+# A board from the circles of a frame that follows a tracked one is refused beyond this turn
+# from the prediction: the square board's labelling nearest to the prediction is then no
+# longer the sweep's, and such a board is made of blobs that are not circles (a glossy
+# object's highlights: spot seed 1 took one 216 degrees off).
+MAX_FIX_TURN_DEG = 45.0
 
 # Turns about the board's vertical axis that turn_to_circles tries: a hand-held sweep that
 # a subsampled recording shows every ninth sensor frame moves about 10 degrees between frames.
@@ -299,7 +309,8 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
                 if (anchors is None or len(anchors) < 2) and len(view.centers_px) >= 3:
                     # The circles are not where the motion so far puts them (a fast turn that
                     # depth alone would miss on a ball): start from the board they show.
-                    T_seen = view.board(depth_m, meta, T_board_W @ T_pred, where, predicted=False)
+                    T_seen = view.board(depth_m, meta, T_board_W @ T_pred, where, predicted=False,
+                                        max_turn_deg=MAX_FIX_TURN_DEG)
                     if T_seen is not None:
                         guess = np.linalg.inv(T_board_W) @ T_seen
                         anchors = view.anchors(meta["markers"], T_board_W, guess, depth_m, K)
