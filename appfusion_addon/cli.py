@@ -86,6 +86,8 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", type=Path, default=None)
     ev.add_argument("--quick", action="store_true")
     ev.add_argument("--no-render", action="store_true", help="skip the render-PSNR comparison in Cycles")
+    ev.add_argument("--seeds", default="0", help="comma-separated simulator seeds: each preset is recorded and "
+                    "scanned once per seed, its rows named PRESET@sSEED beyond seed 0")
     return ap
 
 
@@ -164,7 +166,12 @@ def _cmd_evaluate(args) -> int:
     from ..benchmarks import evaluate
 
     presets = args.presets.split(",") if args.presets else None
-    return evaluate.main(presets=presets, json_path=args.json, quick=args.quick, render=not args.no_render)
+    try:
+        seeds = [int(x) for x in args.seeds.split(",")]
+    except ValueError:
+        raise SystemExit(f"evaluate: --seeds {args.seeds!r} must be comma-separated integers, e.g. 0,1,2")
+    return evaluate.main(presets=presets, json_path=args.json, quick=args.quick, render=not args.no_render,
+                         seeds=seeds)
 
 
 COMMANDS = {"test": _cmd_test, "simulate": _cmd_simulate, "import": _cmd_import, "scan": _cmd_scan,

@@ -33,14 +33,15 @@ TARGETS = {
     "sim51_alpha_err_max_bistatic": ("<=", 0.001),
 }
 # Figures shown without a target: what the capture let the IR samples tell apart.
-DIAGNOSTICS = ("near_highlight_share", "label_accuracy_near_highlight")
+DIAGNOSTICS = ("near_highlight_share", "label_accuracy_near_highlight", "label_accuracy_bound")
 PRESET_TARGETS = {
     "fig7-ball": {"label_accuracy": (">=", 0.80), "alpha_rel_err_max": ("<=", 0.15)},
 }
 
 
 def _target(preset: str, key: str):
-    return PRESET_TARGETS.get(preset, {}).get(key, TARGETS.get(key))
+    """The target of a figure for a row named PRESET or PRESET@sSEED."""
+    return PRESET_TARGETS.get(preset.split("@")[0], {}).get(key, TARGETS.get(key))
 
 
 def _flatten(acc: dict) -> dict:
@@ -159,21 +160,26 @@ def format_rows(results: dict) -> str:
 
 
 def main(presets: list[str] | None = None, json_path: Path | None = None, quick: bool = False,
-         root: Path | None = None, log=print, render: bool = True) -> int:
+         root: Path | None = None, log=print, render: bool = True, seeds: list[int] | tuple[int, ...] = (0,)) -> int:
+    """Evaluate the presets, each at every simulator seed in ``seeds`` (one recording and
+    scan per seed: a figure met at one session only is the noise's draw); rows of seeds
+    other than 0 are named PRESET@sSEED."""
     root = Path(root or REPO / "out" / "evaluate")
     root.mkdir(parents=True, exist_ok=True)
     presets = list(presets or (QUICK_PRESETS if quick else DEFAULT_PRESETS))
     frames = 120 if quick else None
     results, failures = {}, []
     for p in presets:
-        try:
-            results[p] = (evaluate_sim51(quick) if p == SIM51 else
-                          evaluate_preset(p, root, frames, log=log, render=render))
-        except Exception as e:  # a crash is a failure, but the other presets still run
-            results[p] = {"error": f"{type(e).__name__}: {e}"}
-            failures.append(f"{p}: crashed: {type(e).__name__}: {e}")
-            continue
-        failures += check(p, results[p])
+        for seed in ([0] if p == SIM51 else seeds):
+            name = p if seed == 0 else f"{p}@s{seed}"
+            try:
+                results[name] = (evaluate_sim51(quick) if p == SIM51 else
+                                 evaluate_preset(p, root, frames, seed=seed, log=log, render=render))
+            except Exception as e:  # a crash is a failure, but the other presets still run
+                results[name] = {"error": f"{type(e).__name__}: {e}"}
+                failures.append(f"{name}: crashed: {type(e).__name__}: {e}")
+                continue
+            failures += check(name, results[name])
     if not quick:
         results["7scenes-a"] = evaluate_sevenscenes(root, log=log)
         failures += check("7scenes-a", results["7scenes-a"])
