@@ -80,6 +80,36 @@ def best_label_matching(labels: np.ndarray, truth: np.ndarray, k_est: int, k_tru
     return best_map, float(best) / max(1, len(labels))
 
 
+def spread_label_bound(points: np.ndarray, truth: np.ndarray, group: np.ndarray, seen: np.ndarray) -> float:
+    """Label accuracy of an oracle that knows the truth where the data can tell it, and
+    spreads it to the rest by nearness: what any labelling that fills unseen regions from
+    their neighbours can reach.
+
+    points (N, 3); truth (N,) ints; group (N,) ints in [0, G) (the BRDF cut's leaves);
+    seen (G,) bool, the groups whose samples can tell the materials apart. Points of seen
+    groups are right; each other group takes the majority truth of the seen group whose
+    centroid is nearest to its own. 0.0 when no group is seen.
+    """
+    P, t, g = np.asarray(points, np.float64), np.asarray(truth, np.int64), np.asarray(group, np.int64)
+    seen = np.asarray(seen, bool)
+    n_g, k = len(seen), int(t.max()) + 1 if len(t) else 1
+    if not seen[g].any():
+        return 0.0
+    count = np.bincount(g, minlength=n_g).astype(np.float64)
+    centre = np.stack([np.bincount(g, P[:, j], n_g) for j in range(3)], 1) / np.maximum(count, 1.0)[:, None]
+    votes = np.zeros((n_g, k), np.int64)
+    np.add.at(votes, (g, t), 1)
+    majority = votes.argmax(1)
+    src = np.flatnonzero(seen & (count > 0))
+    pred = np.empty(n_g, np.int64)
+    for s0 in range(0, n_g, 2048):
+        c = centre[s0:s0 + 2048]
+        near = ((c[:, None] - centre[src][None]) ** 2).sum(-1).argmin(1)
+        pred[s0:s0 + 2048] = majority[src[near]]
+    right = np.where(seen[g], True, pred[g] == t)
+    return float(right.mean())
+
+
 def relative_error(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """|est - truth| / |truth| elementwise."""
     truth = np.asarray(truth, np.float64)

@@ -92,7 +92,7 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
     k_true = int(obj["cluster"].max()) + 1
     mapping, acc = accuracy.best_label_matching(refl.labels, truth, len(refl.alpha), k_true)
     out["label_accuracy"] = acc
-    out.update(_near_highlight_labels(refl, truth, mapping))
+    out.update(_near_highlight_labels(refl, truth, mapping, points))
     alpha_true = np.array([obj["alpha"][obj["cluster"] == c].mean() for c in range(k_true)])
     rel = [float(accuracy.relative_error(refl.alpha[e], alpha_true[t])) for e, t in mapping.items()
            if alpha_true[t] > 0]
@@ -118,21 +118,26 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
 NEAR_HIGHLIGHT_DEG = 10.0
 
 
-def _near_highlight_labels(refl, truth: np.ndarray, mapping: dict) -> dict:
+def _near_highlight_labels(refl, truth: np.ndarray, mapping: dict, points: np.ndarray | None = None) -> dict:
     """Label accuracy over the points whose leaf buffer saw a half vector within
     NEAR_HIGHLIGHT_DEG of its normal, with the labels matched as for all points, and those
     points' share: what the IR samples can tell apart, beside what neighbours had to fill in
-    (docs/reflectometry.md)."""
+    (docs/reflectometry.md). With the points (N, 3), also ``label_accuracy_bound``: those
+    leaves labelled right and the rest from the nearest of them
+    (:func:`accuracy.spread_label_bound`)."""
     sums = np.asarray(getattr(refl, "leaf_sums", np.zeros(0)))
     if sums.ndim != 3 or len(refl.leaf_of_point) != len(truth):
         return {}
     from .brdf.hbsab import closest_half_angle_deg
 
-    near = closest_half_angle_deg(sums, refl.w_min)[refl.leaf_of_point] < NEAR_HIGHLIGHT_DEG
+    near_leaf = closest_half_angle_deg(sums, refl.w_min) < NEAR_HIGHLIGHT_DEG
+    near = near_leaf[refl.leaf_of_point]
     out = {"near_highlight_share": float(near.mean())}
     if near.any():
         mapped = np.array([mapping.get(int(e), -1) for e in range(len(refl.alpha))])[refl.labels[near]]
         out["label_accuracy_near_highlight"] = float((mapped == truth[near]).mean())
+        if points is not None:
+            out["label_accuracy_bound"] = accuracy.spread_label_bound(points, truth, refl.leaf_of_point, near_leaf)
     return out
 
 
