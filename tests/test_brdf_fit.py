@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from appfusion.core.brdf import hbsab, sim51
-from appfusion.core.brdf.fit import FitConfig, diffuse_level, fit, fit_many, fit_shared_alpha
+from appfusion.core.brdf.fit import FitConfig, cluster_ok, diffuse_level, fit, fit_many, fit_shared_alpha
 from appfusion.core.brdf.ward import ward_brdf
 
 RES = 32
@@ -133,3 +133,16 @@ def test_shared_alpha_with_noise_and_other_scales():
     assert abs(shared / 0.5 - 1) < 0.01 and 0 < sigma < 0.02
     # buffers with no samples do not tell alphas apart: the start comes back, undetermined
     assert fit_shared_alpha(np.zeros_like(nodes[:2]), 0.3, cfg) == (0.3, float("inf"))
+
+
+def test_a_lobe_seen_only_on_its_flanks_rests_on_the_cap_and_a_cluster_keeps_it():
+    # Beyond 8 degrees of a glossy lobe's centre only, the peak the flanks imply is more than
+    # PEAK_CAP times the samples' range: the fit holds it down and alpha reads high.
+    flanks = {k: float(v) for k, v in fit(jnp.asarray(_node_buffer(0.05, 0.3, 0.3, 8.0, 0)), FitConfig()).items()}
+    assert flanks["at_cap"] == 1.0 and flanks["ok"] == 0.0
+    assert 0.05 < flanks["alpha"] < 0.08
+    core = {k: float(v) for k, v in fit(jnp.asarray(_node_buffer(0.05, 0.3, 0.3, 4.0, 0)), FitConfig()).items()}
+    assert core["at_cap"] == 0.0 and core["ok"] == 1.0
+    ok, at_cap = cluster_ok({"ok": np.array([1.0, 0.0, 0.0]), "at_cap": np.array([0.0, 1.0, 0.0])})
+    np.testing.assert_array_equal(ok, [True, True, False])
+    np.testing.assert_array_equal(at_cap, [False, True, False])

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import hbsab, kmeans
-from .fit import FitConfig, diffuse_level, fit_batch, fit_many, fit_many_from, fit_shared_alpha
+from .fit import FitConfig, cluster_ok, diffuse_level, fit_batch, fit_many, fit_many_from, fit_shared_alpha
 from .ward import ward_retro
 
 
@@ -651,13 +651,18 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
         r = fit_clusters(cut_sums, node_w, fit_cfg, diffuse if cfg.pool_diffuse else None)
     else:
         r = fit_clusters(leaf_sums, weights, fit_cfg, leaf_diffuse)
-    ok = r["ok"].astype(bool) & (n_rel > 0)
+    ok, at_cap = cluster_ok(r)
+    ok, at_cap = ok & (n_rel > 0), at_cap & (n_rel > 0)
     alpha, alpha_sigma = r["alpha"].astype(np.float32), r["alpha_sigma"].astype(np.float32)
     if cfg.alpha_fit == "shared" and restart:
         for j in np.flatnonzero(ok & (alpha >= cfg.shared_min_alpha)):
             a, sigma = fit_shared_alpha(cut_sums[np.flatnonzero(node_w[:, j] > 0)], float(alpha[j]), fit_cfg)
             if np.isfinite(sigma):      # else the pooled fit's stands
                 alpha[j], alpha_sigma[j] = a, sigma
+    for j in np.flatnonzero(at_cap):
+        messages.append(f"cluster {j}: the highlight's peak is not resolved (the fit's lobe rests on its cap); "
+                        f"alpha {float(alpha[j]):.3g} is read from its flanks and may read high: scan the region "
+                        f"{_where(tree, cut[leaf_label[tree.leaf_lo[cut]] == j])} facing the sensor")
     for j in np.flatnonzero(~ok):
         nodes = cut[leaf_label[tree.leaf_lo[cut]] == j]
         if len(nodes) and n_rel > 0:

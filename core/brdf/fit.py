@@ -203,10 +203,11 @@ def _fit_one(sums: jnp.ndarray, cfg: FitConfig, start: jnp.ndarray | None = None
     cov = jnp.linalg.inv(A) * (c / jnp.maximum(n - n_par, 1))
     wsum = jnp.maximum(jnp.sum(w_two), 1e-30)
     sigma = jnp.sqrt(jnp.maximum(cov[0, 0], 0.0))
-    inside = (p[0] > ALPHA_MIN * 1.01) & (p[0] < ALPHA_MAX * 0.99) & (p[1] < rho_cap(p[0]) * 0.99)
-    ok = (n >= cfg.min_entries) & (p[1] > 0) & inside & jnp.isfinite(sigma)
+    held = ((n >= cfg.min_entries) & (p[1] > 0) & (p[0] > ALPHA_MIN * 1.01) & (p[0] < ALPHA_MAX * 0.99)
+            & jnp.isfinite(sigma))
+    at_cap = p[1] >= rho_cap(p[0]) * 0.99
     return {"alpha": p[0], "rho_s": p[1], "diffuse": p[2], "alpha_sigma": sigma,
-            "rms": jnp.sqrt(c / wsum), "n_samples": n, "ok": ok}
+            "rms": jnp.sqrt(c / wsum), "n_samples": n, "ok": held & ~at_cap, "at_cap": held & at_cap}
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -214,7 +215,8 @@ def fit(sums: jnp.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, jnp.ndarra
     """Fit one buffer (E, NCH). Returns scalars: alpha, rho_s (in the buffer's value units),
     diffuse (the subtracted level), alpha_sigma (1-sigma from the Gauss-Newton covariance
     scaled by the residual), rms (weighted residual), n_samples, ok (enough samples, a
-    positive specular and alpha inside its range)."""
+    positive specular, alpha inside its range and the peak under PEAK_CAP), at_cap (all
+    of that but the peak on the cap: see :func:`cluster_ok`)."""
     return _fit_one(sums, cfg)
 
 
@@ -244,6 +246,17 @@ def _pow2_padded(sums: np.ndarray) -> jnp.ndarray:
 def fit_batch(sums: np.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, np.ndarray]:
     """:func:`fit_many` over (K, E, NCH) padded to a power of two; numpy outputs (K,)."""
     return {name: np.asarray(v)[:len(sums)] for name, v in fit_many(_pow2_padded(sums), cfg).items()}
+
+
+def cluster_ok(r: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(ok, at_cap), each (K,) bool, of clusters' fits ``r`` (:func:`fit_batch`): a cluster's
+    alpha stands also where its lobe's peak rests on the cap. The cap keeps a node's quick
+    fit from narrowing onto noise; a cluster pools many nodes, and one whose highlight's
+    core is censored or unseen (a glossy lobe) reads its alpha from the flanks, high at
+    worst (flanks beyond 8 degrees only: 0.071 for 0.05) and often right (three-materials
+    seed 1: 0.046 for 0.05). Refusing it would leave the default alpha in the asset."""
+    at_cap = np.asarray(r["at_cap"], bool)
+    return np.asarray(r["ok"], bool) | at_cap, at_cap
 
 
 SHARED_STEPS = 5      # reweightings of the censored bounds in a fixed-alpha fit

@@ -15,6 +15,7 @@ import dataclasses
 import numpy as np
 
 from .brdf_cut import fit_clusters
+from .fit import cluster_ok
 from .stage import ReflectanceResult, determined_sigma
 
 
@@ -51,7 +52,7 @@ def reassign(result: ReflectanceResult, point_ids: np.ndarray, cluster: int) -> 
         out[affected] = new.astype(out.dtype)
         return out
 
-    ok = r["ok"].astype(bool)
+    ok, _ = cluster_ok(r)
     messages = [f"cluster {c}: too few IR samples to refit alpha ({int(n)} entries); scan it from more angles"
                 for c, n, good in zip(affected, r["n_samples"], ok) if not good]
     return dataclasses.replace(
