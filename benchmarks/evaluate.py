@@ -33,7 +33,7 @@ TARGETS = {
     "sim51_alpha_err_max_bistatic": ("<=", 0.001),
 }
 # Figures shown without a target: what the capture let the IR samples tell apart.
-DIAGNOSTICS = ("near_highlight_share", "label_accuracy_near_highlight", "label_accuracy_bound")
+DIAGNOSTICS = ("near_highlight_share", "label_accuracy_near_highlight", "label_accuracy_spread")
 PRESET_TARGETS = {
     "fig7-ball": {"label_accuracy": (">=", 0.80), "alpha_rel_err_max": ("<=", 0.15)},
 }

@@ -80,10 +80,11 @@ def best_label_matching(labels: np.ndarray, truth: np.ndarray, k_est: int, k_tru
     return best_map, float(best) / max(1, len(labels))
 
 
-def spread_label_bound(points: np.ndarray, truth: np.ndarray, group: np.ndarray, seen: np.ndarray) -> float:
+def spread_label_oracle(points: np.ndarray, truth: np.ndarray, group: np.ndarray, seen: np.ndarray) -> float:
     """Label accuracy of an oracle that knows the truth where the data can tell it, and
-    spreads it to the rest by nearness: what any labelling that fills unseen regions from
-    their neighbours can reach.
+    spreads it to the rest by nearness: what a labelling that fills the other regions from
+    their neighbours alone can reach. Not a bound on every labelling: one that reads what
+    the other regions' samples do show (a broad lobe's tail) can do better.
 
     points (N, 3); truth (N,) ints; group (N,) ints in [0, G) (the BRDF cut's leaves);
     seen (G,) bool, the groups whose samples can tell the materials apart. Points of seen

@@ -122,9 +122,9 @@ def _near_highlight_labels(refl, truth: np.ndarray, mapping: dict, points: np.nd
     """Label accuracy over the points whose leaf buffer saw a half vector within
     NEAR_HIGHLIGHT_DEG of its normal, with the labels matched as for all points, and those
     points' share: what the IR samples can tell apart, beside what neighbours had to fill in
-    (docs/reflectometry.md). With the points (N, 3), also ``label_accuracy_bound``: those
+    (docs/reflectometry.md). With the points (N, 3), also ``label_accuracy_spread``: those
     leaves labelled right and the rest from the nearest of them
-    (:func:`accuracy.spread_label_bound`)."""
+    (:func:`accuracy.spread_label_oracle`)."""
     sums = np.asarray(getattr(refl, "leaf_sums", np.zeros(0)))
     if sums.ndim != 3 or len(refl.leaf_of_point) != len(truth):
         return {}
@@ -137,7 +137,7 @@ def _near_highlight_labels(refl, truth: np.ndarray, mapping: dict, points: np.nd
         mapped = np.array([mapping.get(int(e), -1) for e in range(len(refl.alpha))])[refl.labels[near]]
         out["label_accuracy_near_highlight"] = float((mapped == truth[near]).mean())
         if points is not None:
-            out["label_accuracy_bound"] = accuracy.spread_label_bound(points, truth, refl.leaf_of_point, near_leaf)
+            out["label_accuracy_spread"] = accuracy.spread_label_oracle(points, truth, refl.leaf_of_point, near_leaf)
     return out
 
 

@@ -122,7 +122,7 @@ def test_label_matching():
     assert mapping == {2: 0, 0: 1, 1: 2} and acc == pytest.approx(5 / 6)
 
 
-def test_spread_label_bound():
+def test_spread_label_oracle():
     # Six groups on a line, materials 0 0 0 1 1 1; groups 0 and 5 seen. Spread by nearness,
     # groups 1 and 2 take material 0 (right, wrong), 3 and 4 material 1 (right, right)...
     x = np.repeat(np.arange(6.0), 2)
@@ -131,13 +131,13 @@ def test_spread_label_bound():
     group = np.repeat(np.arange(6), 2)
     seen = np.array([True, False, False, False, False, True])
     # ...group 2 (x = 2) is nearer group 0 and wrong: 10 of 12 points right.
-    assert accuracy.spread_label_bound(P, truth, group, seen) == pytest.approx(10 / 12)
+    assert accuracy.spread_label_oracle(P, truth, group, seen) == pytest.approx(10 / 12)
     # A seen group's own points count right even when mixed, and its majority (a tie: the
     # lower label) is what spreads: group 5 reads (1, 0), so groups 3 and 4 take 0.
     truth2 = truth.copy()
     truth2[11] = 0
-    assert accuracy.spread_label_bound(P, truth2, group, seen) == pytest.approx(6 / 12)
-    assert accuracy.spread_label_bound(P, truth, group, np.zeros(6, bool)) == 0.0
+    assert accuracy.spread_label_oracle(P, truth2, group, seen) == pytest.approx(6 / 12)
+    assert accuracy.spread_label_oracle(P, truth, group, np.zeros(6, bool)) == 0.0
 
 
 def test_board_symmetry_removes_a_quarter_turn():

@@ -71,10 +71,10 @@ def test_near_highlight_labels_use_the_all_points_matching():
     fig = report._near_highlight_labels(refl, truth, {0: 1, 1: 0})
     assert fig["near_highlight_share"] == 0.5
     assert abs(fig["label_accuracy_near_highlight"] - 2 / 3) < 1e-12   # points 0, 1 right, 2 wrong
-    assert "label_accuracy_bound" not in fig
+    assert "label_accuracy_spread" not in fig
     # With the points: leaf 0 right, leaf 1 takes leaf 0's majority (0): only point 5 of it right.
     pts = np.c_[np.arange(6.0), np.zeros(6), np.zeros(6)]
-    bound = report._near_highlight_labels(refl, truth, {0: 1, 1: 0}, pts)["label_accuracy_bound"]
-    assert abs(bound - 4 / 6) < 1e-12
+    spread = report._near_highlight_labels(refl, truth, {0: 1, 1: 0}, pts)["label_accuracy_spread"]
+    assert abs(spread - 4 / 6) < 1e-12
     assert report._near_highlight_labels(types.SimpleNamespace(leaf_sums=np.zeros(0), leaf_of_point=np.zeros(0)),
                                          truth, {}) == {}
