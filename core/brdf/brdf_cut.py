@@ -660,9 +660,11 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
             if np.isfinite(sigma):      # else the pooled fit's stands
                 alpha[j], alpha_sigma[j] = a, sigma
     for j in np.flatnonzero(at_cap):
+        nodes = cut[leaf_label[tree.leaf_lo[cut]] == j]
+        where = f"the region {_where(tree, nodes)}" if len(nodes) else "it"
         messages.append(f"cluster {j}: the highlight's peak is not resolved (the fit's lobe rests on its cap); "
-                        f"alpha {float(alpha[j]):.3g} is read from its flanks and may read high: scan the region "
-                        f"{_where(tree, cut[leaf_label[tree.leaf_lo[cut]] == j])} facing the sensor")
+                        f"alpha {float(alpha[j]):.3g} is read from its flanks and may read high: scan {where} "
+                        "facing the sensor")
     for j in np.flatnonzero(~ok):
         nodes = cut[leaf_label[tree.leaf_lo[cut]] == j]
         if len(nodes) and n_rel > 0:
