@@ -185,12 +185,16 @@ MAX_FIX_TURN_DEG = 45.0
 TURN_SEARCH_DEG = np.arange(-30.0, 30.5, 2.0)
 
 
+def _turn_z(a_rad: float) -> np.ndarray:
+    """(4, 4) rotation by a_rad about z."""
+    Rz = np.eye(4)
+    Rz[:2, :2] = [[np.cos(a_rad), -np.sin(a_rad)], [np.sin(a_rad), np.cos(a_rad)]]
+    return Rz
+
+
 def turned_about_board(T_board_W: np.ndarray, T_world_cam: np.ndarray, deg: float) -> np.ndarray:
     """T_world_cam (4, 4) carried ``deg`` degrees about the board's z axis through its origin."""
-    a = np.radians(deg)
-    Rz = np.eye(4)
-    Rz[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
-    return np.linalg.inv(T_board_W) @ Rz @ T_board_W @ T_world_cam
+    return np.linalg.inv(T_board_W) @ _turn_z(np.radians(deg)) @ T_board_W @ T_world_cam
 
 
 def turn_to_circles(view: MarkerView, markers_meta: dict, T_board_W: np.ndarray, T_world_depth: np.ndarray,
@@ -235,10 +239,7 @@ def _best_labelling(kf: KinectFusion, depth_m: np.ndarray, T_W_board: np.ndarray
     turns = range(4) if _quarter_turn_symmetric(markers_meta["centers_m"]) else range(1)
     best, best_fit = T_W_board @ T_board_depth, -1.0
     for k in turns:
-        a = k * np.pi / 2
-        Rz = np.eye(4)
-        Rz[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
-        guess = T_W_board @ Rz @ T_board_depth
+        guess = T_W_board @ _turn_z(k * np.pi / 2) @ T_board_depth
         res = kf.peek(depth_m, guess)
         if res.ok and res.fitness > best_fit:
             best, best_fit = guess, res.fitness
