@@ -57,3 +57,13 @@ def test_a_cube_is_rejected_with_its_residual():
     list(s.run_stage("environment"))
     assert s.results["environment"] is None
     assert any("rejected" in w and "fit residual" in w for w in s.warnings["environment"])
+
+
+def test_the_ball_fusion_takes_fusion_options_by_name():
+    import pytest
+
+    sphere = sphere_vertices_faces(CENTER, RADIUS, 120)
+    s = Session(SceneSource(meta(ball_radius_m=RADIUS), _shots(sphere, n=2)),
+                Settings(options={"environment": {"centred_tsdf": True, "voxel_m": "fine"}}))
+    with pytest.raises(ValueError, match="option environment.voxel_m='fine'"):
+        list(s.run_stage("environment"))

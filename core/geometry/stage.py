@@ -37,10 +37,10 @@ class GeometryResult:
     lost_frame_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
-def fusion_params(options: dict, board_in_view: bool) -> FusionParams:
+def fusion_params(options: dict, board_in_view: bool, stage: str = "geometry") -> FusionParams:
     """FusionParams from a stage's options: any of its fields by name (a room-scale recording
     wants 1 cm voxels and a 4 m range, say), over the anchored-tracking settings when the
-    recording has the board."""
+    recording has the board. stage names the options in errors."""
     base = dict(ANCHORED_TRACKING) if board_in_view else {}
     for f in fields(FusionParams):
         if f.name in options:
@@ -49,7 +49,7 @@ def fusion_params(options: dict, board_in_view: bool) -> FusionParams:
                 base[f.name] = tuple(int(v) for v in options[f.name]) if isinstance(default, tuple) \
                     else type(default)(options[f.name])
             except (TypeError, ValueError) as e:
-                raise ValueError(f"option geometry.{f.name}={options[f.name]!r}: must be like {default!r}") from e
+                raise ValueError(f"option {stage}.{f.name}={options[f.name]!r}: must be like {default!r}") from e
     return FusionParams(**base)
 
 

@@ -11,7 +11,11 @@ neighbouring pixels and colours, which doubled the map's error.
 
 Options (``ctx.settings.options["environment"]``): reuse_exr (a ``*_squares.exr`` two-
 square image or an equirectangular EXR from an earlier capture on the same board: used
-as-is), voxel_m, max_fit_rms_m (default 2.5 mm), res (default 128).
+as-is), max_fit_rms_m (default 2.5 mm), res (default 128), and any FusionParams field
+(voxel_m, default 3 mm; centred_tsdf, the exact TSDF, off as in the geometry stage: on the
+three-materials sweeps it halves the tracked rotations' error, and the map's error at
+seeds 0 / 1 / 2 goes from 0.096 / 0.113 / 0.148 to 0.092 / 0.112 / 0.105, but the ball's
+centre then reads 0.9-1.1 mm high against 0.57 mm by default: docs/geometry.md).
 """
 from __future__ import annotations
 
@@ -24,9 +28,9 @@ import numpy as np
 from ..calib.depth import depth_to_metres, intrinsics
 from ..exr import read_exr, write_exr
 from ..frames import paired_with_depth
-from ..geometry.fusion import ANCHORED_TRACKING, FusionParams
 from ..geometry.markers import box_mask, crop_mesh
 from ..geometry.sphere_fit import SphereFitError, fit_sphere
+from ..geometry.stage import fusion_params
 from ..geometry.tracking import track_sequence
 from ..kinect.decode import demosaic_grbg, grbg_channels
 from ..session import Progress, StageContext
@@ -113,7 +117,7 @@ def run_environment(ctx: StageContext) -> Generator[Progress, None, EnvironmentR
                  "reuse an earlier capture with the option environment.reuse_exr")
         yield Progress("environment", 1.0, "no environment phase", warnings=list(ctx.warnings))
         return None
-    params = FusionParams(voxel_m=float(opt("voxel_m", 0.003)), **ANCHORED_TRACKING)
+    params = fusion_params({"voxel_m": 0.003, **ctx.settings.options.get("environment", {})}, True, "environment")
     log = yield from track_sequence(src, "environment", ("environment",), ("environment",), params)
     for w in log.warnings:
         ctx.warn(w)
