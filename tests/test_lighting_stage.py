@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from appfusion.core.session import Session, Settings
 from appfusion.core.sphere_map import squares_to_sphere, texel_uv
@@ -60,10 +61,8 @@ def test_a_cube_is_rejected_with_its_residual():
 
 
 def test_the_ball_fusion_takes_fusion_options_by_name():
-    import pytest
-
     sphere = sphere_vertices_faces(CENTER, RADIUS, 120)
     s = Session(SceneSource(meta(ball_radius_m=RADIUS), _shots(sphere, n=2)),
-                Settings(options={"environment": {"centred_tsdf": True, "voxel_m": "fine"}}))
+                Settings(options={"environment": {"voxel_m": "fine"}}))
     with pytest.raises(ValueError, match="option environment.voxel_m='fine'"):
         list(s.run_stage("environment"))
