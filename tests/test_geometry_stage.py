@@ -100,7 +100,7 @@ def test_disparity_declared_as_millimetres_and_wrong_scale():
 
 def test_fusion_options_by_field_name_over_the_anchored_settings():
     from appfusion.core.geometry.fusion import ANCHORED_TRACKING, FusionParams
-    from appfusion.core.geometry.stage import fusion_params
+    from appfusion.core.geometry.fusion import fusion_params
 
     p = fusion_params({"voxel_m": 0.01, "depth_max_m": 4, "iterations": [3, 3]}, board_in_view=True)
     assert (p.voxel_m, p.depth_max_m, p.iterations) == (0.01, 4.0, (3, 3))

@@ -659,14 +659,15 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
             a, sigma = fit_shared_alpha(cut_sums[np.flatnonzero(node_w[:, j] > 0)], float(alpha[j]), fit_cfg)
             if np.isfinite(sigma):      # else the pooled fit's stands
                 alpha[j], alpha_sigma[j] = a, sigma
+    cut_label = leaf_label[tree.leaf_lo[cut]]
     for j in np.flatnonzero(at_cap):
-        nodes = cut[leaf_label[tree.leaf_lo[cut]] == j]
+        nodes = cut[cut_label == j]
         where = f"the region {_where(tree, nodes)}" if len(nodes) else "it"
         messages.append(f"cluster {j}: the highlight's peak is not resolved (the fit's lobe rests on its cap); "
                         f"alpha {float(alpha[j]):.3g} is read from its flanks and may read high: scan {where} "
                         "facing the sensor")
     for j in np.flatnonzero(~ok):
-        nodes = cut[leaf_label[tree.leaf_lo[cut]] == j]
+        nodes = cut[cut_label == j]
         if len(nodes) and n_rel > 0:
             messages.append(f"cluster {j}: too few IR samples to fit alpha ({int(r['n_samples'][j])} entries); "
                             f"scan the region {_where(tree, nodes)} from more directions")

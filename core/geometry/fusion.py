@@ -15,7 +15,7 @@ when the markers are seen).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -57,6 +57,22 @@ class FusionParams:
 # steps leaves the ATE within 0.1 mm (three-materials 1.96 -> 1.99 mm, spot 2.36 -> 2.43 mm)
 # in half the time; depth alone (no board) drifts more at that resolution, so it keeps the defaults.
 ANCHORED_TRACKING = {"track_scale": 4, "iterations": (2, 3, 4)}
+
+
+def fusion_params(options: dict, board_in_view: bool, stage: str = "geometry") -> FusionParams:
+    """FusionParams from a stage's options: any of its fields by name (a room-scale recording
+    wants 1 cm voxels and a 4 m range, say), over the anchored-tracking settings when the
+    recording has the board. stage names the options in errors."""
+    base = dict(ANCHORED_TRACKING) if board_in_view else {}
+    for f in fields(FusionParams):
+        if f.name in options:
+            default = getattr(FusionParams, f.name)
+            try:
+                base[f.name] = tuple(int(v) for v in options[f.name]) if isinstance(default, tuple) \
+                    else type(default)(options[f.name])
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"option {stage}.{f.name}={options[f.name]!r}: must be like {default!r}") from e
+    return FusionParams(**base)
 
 
 @dataclass

@@ -10,13 +10,13 @@ default 4 mm), smooth_radius_m and smooth_iterations (the vertex-normal filter, 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Generator
 
 import numpy as np
 
 from ..session import Progress, StageContext
-from .fusion import ANCHORED_TRACKING, FusionParams
+from .fusion import fusion_params
 from .markers import box_mask, box_overflow, crop_mesh
 from .points import SMOOTH_ITERATIONS, SMOOTH_RADIUS_M, sample_points
 from .tracking import track_sequence
@@ -35,22 +35,6 @@ class GeometryResult:
     T_board_depth: np.ndarray
     board_found: bool
     lost_frame_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-
-
-def fusion_params(options: dict, board_in_view: bool, stage: str = "geometry") -> FusionParams:
-    """FusionParams from a stage's options: any of its fields by name (a room-scale recording
-    wants 1 cm voxels and a 4 m range, say), over the anchored-tracking settings when the
-    recording has the board. stage names the options in errors."""
-    base = dict(ANCHORED_TRACKING) if board_in_view else {}
-    for f in fields(FusionParams):
-        if f.name in options:
-            default = getattr(FusionParams, f.name)
-            try:
-                base[f.name] = tuple(int(v) for v in options[f.name]) if isinstance(default, tuple) \
-                    else type(default)(options[f.name])
-            except (TypeError, ValueError) as e:
-                raise ValueError(f"option {stage}.{f.name}={options[f.name]!r}: must be like {default!r}") from e
-    return FusionParams(**base)
 
 
 def run_geometry(ctx: StageContext) -> Generator[Progress, None, GeometryResult | None]:

@@ -28,9 +28,9 @@ import numpy as np
 from ..calib.depth import depth_to_metres, intrinsics
 from ..exr import read_exr, write_exr
 from ..frames import paired_with_depth
+from ..geometry.fusion import fusion_params
 from ..geometry.markers import box_mask, crop_mesh
 from ..geometry.sphere_fit import SphereFitError, fit_sphere
-from ..geometry.stage import fusion_params
 from ..geometry.tracking import track_sequence
 from ..kinect.decode import demosaic_grbg, grbg_channels
 from ..session import Progress, StageContext
