@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from appfusion.core.geometry.fusion import FusionParams, KinectFusion, newton_depth
+from appfusion.core.geometry.fusion import FusionParams, KinectFusion, drop_depth_edges, newton_depth
 from appfusion.core.geometry.icp import anchor_terms, icp_point_to_plane, normal_map, vertex_map
 from appfusion.core.geometry.markers import fit_rigid
 from conftest import shared_path
@@ -192,3 +192,21 @@ def test_newton_depth_on_a_linear_field():
     np.testing.assert_allclose(out_m[0, 0], depth[0, 0] + (vals * w_masked).sum() / w_masked.sum() * trunc, rtol=1e-5)
     # no hit stays no hit
     assert newton_depth(np.zeros((1, 1)), vals[None, None], w[None, None], ray[None, None], R, voxel, trunc)[0, 0] == 0
+
+
+def test_drop_depth_edges_clears_the_pixels_beside_holes_and_jumps():
+    d = np.full((6, 7), 0.5, np.float32)
+    d[:, 5:] = 0.53            # a 3 cm step between columns 4 and 5
+    d[2, 2] = 0.0              # a hole
+    d[4, 1] = 0.51             # a 1 cm bump: kept at a 2 cm limit
+    out = drop_depth_edges(d, 0.02)
+    dropped = (out == 0) & (d > 0)
+    expect = np.zeros_like(dropped)
+    expect[:, 4:6] = True                                  # both sides of the step
+    expect[1, 2] = expect[3, 2] = expect[2, 1] = expect[2, 3] = True   # the hole's 4-neighbours
+    np.testing.assert_array_equal(dropped, expect)
+    np.testing.assert_array_equal(out[~dropped], d[~dropped])
+    assert out.dtype == np.float32 and out[2, 2] == 0
+    # a looser limit keeps the step; the hole's neighbours go at any limit
+    loose = drop_depth_edges(d, 0.05)
+    assert (loose[:, 4:6] > 0).all() and loose[1, 2] == 0

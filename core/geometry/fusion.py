@@ -51,6 +51,8 @@ class FusionParams:
     # the exact TSDF. Off by default: it cuts the ATE 2-3x, but the stages after geometry,
     # tuned on the old model, lose on it (docs/geometry.md).
     centred_tsdf: bool = False
+    # A depth pixel beside a hole or a jump larger than this is not integrated (0: all are).
+    edge_jump_m: float = 0.0
 
 
 # With the circles anchoring each frame, tracking at a quarter of the resolution with fewer
@@ -144,6 +146,23 @@ def newton_depth(depth_m: np.ndarray, corner_tsdf: np.ndarray, corner_w: np.ndar
     k = np.where(full, np.maximum(-along * trunc_m / rays_cam[..., 2], 1.0), 1.0)
     dz = np.clip(f * trunc_m / k, -1.5 * voxel_m, 1.5 * voxel_m)
     return np.where(depth_m > 0, depth_m + dz, 0).astype(np.float32)
+
+
+def drop_depth_edges(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
+    """depth_m (H, W) with every pixel that has a 4-neighbour missing (0) or farther than
+    ``jump_m`` in depth set to 0 (missing); float32.
+
+    The sensor drops out at grazing angles, so the pixels beside its holes are the grazing
+    ones, where a projective TSDF is least reliable: their noise along the ray is several times
+    the truncation's share, and a distance past -trunc is not fused while one past +trunc is
+    clipped and kept, which pulls the surface inwards."""
+    d = np.asarray(depth_m, np.float32)
+    edge = d <= 0
+    for a, b, ea, eb in ((d[:, :-1], d[:, 1:], edge[:, :-1], edge[:, 1:]), (d[:-1], d[1:], edge[:-1], edge[1:])):
+        bad = (a <= 0) | (b <= 0) | (np.abs(a - b) > jump_m)
+        ea |= bad
+        eb |= bad
+    return np.where(edge, np.float32(0), d)
 
 
 def rotation_deg(R: np.ndarray) -> float:
@@ -327,7 +346,8 @@ class KinectFusion:
 
     def integrate(self, depth_m: np.ndarray, T_world_cam: np.ndarray | None = None) -> None:
         """Fuse a depth frame (H, W) float32 metres seen from ``T_world_cam`` (default: current pose)."""
-        d = self._image(self._check_depth(depth_m))
+        d = self._check_depth(depth_m)
+        d = self._image(drop_depth_edges(d, self.p.edge_jump_m) if self.p.edge_jump_m > 0 else d)
         ext = self._extrinsic(self.T_world_cam if T_world_cam is None else T_world_cam)
         blocks = self.vbg.compute_unique_block_coordinates(
             d, self._Kt, ext, 1.0, self.p.depth_max_m, self.p.trunc_voxels)
