@@ -12,7 +12,9 @@ cut's buffers, with no rescanning.
 rho_s is per cluster in the albedo result and its eq. 8 sums are not kept per point, so a
 cluster's new rho_s is the point-count-weighted mean of its points' former clusters'
 rho_s (exact when a cluster gains or loses points of one material; the albedo stage
-refits it exactly when run again).
+refits it exactly when run again). When the albedo stage relabelled points from the RGB
+frames (its option ``rgb_labels``), painting starts from those labels, and once applied the
+painted labels are the reflectance result's and the albedo result's own are dropped.
 """
 from __future__ import annotations
 
@@ -60,6 +62,8 @@ def _surface(geo):
 
 def begin(scene, live):
     """Create the paint mesh with ``af_clusters`` from the current labels; returns the object."""
+    from ..core.appearance.rgb_labels import labels_in_use
+
     geo, refl = live.session.results.get("geometry"), live.session.results.get("reflectance")
     if geo is None or refl is None:
         raise ValueError("painting clusters needs the geometry and reflectance stages finished")
@@ -69,7 +73,7 @@ def begin(scene, live):
     obj = ensure_surface(scene, f"{scene.appfusion.scan_name}_paint", verts, faces)
     mesh = obj.data
     attr = mesh.color_attributes.get(PAINT_ATTR) or mesh.color_attributes.new(PAINT_ATTR, "FLOAT_COLOR", "POINT")
-    labels_v = np.asarray(refl.labels, np.int64)[pm.point_of_vertex]
+    labels_v = labels_in_use(refl, live.session.results.get("albedo")).astype(np.int64)[pm.point_of_vertex]
     attr.data.foreach_set("color", rgba(paint_palette(pm.k)[labels_v]).ravel())
     mesh.color_attributes.active_color = attr
     mesh.update()
@@ -97,14 +101,18 @@ def refit(refl, alb, new_labels: np.ndarray):
 
     new_labels (N,) int in 0..K (K: a new cluster). Returns (reflectance, albedo or None,
     number of points moved)."""
+    from ..core.appearance.rgb_labels import labels_in_use
     from ..core.brdf.refine import reassign
 
-    old = np.asarray(refl.labels, np.int64)
+    old = labels_in_use(refl, alb).astype(np.int64)
     k_old = len(refl.alpha)
     moved = np.flatnonzero(new_labels != old)
+    # The points to move are those whose painted label differs from the reflectance result's,
+    # which includes the ones the albedo stage relabelled and the user left as they were.
+    to_move = np.flatnonzero(new_labels != np.asarray(refl.labels, np.int64))
     out = refl
-    for c in np.unique(new_labels[moved]):
-        ids = moved[new_labels[moved] == c]
+    for c in np.unique(new_labels[to_move]):
+        ids = to_move[new_labels[to_move] == c]
         # a new cluster is appended once; later targets are existing clusters by then
         out = reassign(out, ids, int(c) if c < k_old else len(out.alpha))
     if alb is None or not len(moved):
@@ -114,7 +122,7 @@ def refit(refl, alb, new_labels: np.ndarray):
     np.add.at(mix, (np.asarray(out.labels, np.int64), old), 1.0)
     rs_old = np.asarray(alb.rho_s, np.float64)
     rho_s = (mix @ rs_old) / np.maximum(mix.sum(1, keepdims=True), 1.0)
-    alb = dataclasses.replace(alb, rho_s=rho_s.astype(np.float32))
+    alb = dataclasses.replace(alb, rho_s=rho_s.astype(np.float32), labels=np.zeros(0, np.int32))
     return out, alb, len(moved)
 
 

@@ -47,9 +47,11 @@ def reflectance_view(scene, live, refl) -> None:
     """Cluster rows and label colours from a ReflectanceResult (also after painting)."""
     from .runner import set_clusters
 
-    labels = np.asarray(refl.labels, np.int64)
-    k = len(refl.alpha)
+    from ..core.appearance.rgb_labels import labels_in_use
+
     alb = live.session.results.get("albedo")
+    labels = labels_in_use(refl, alb).astype(np.int64)
+    k = len(refl.alpha)
     rho_s = getattr(alb, "rho_s", None)
     set_clusters(scene.appfusion, refl.alpha, np.bincount(labels, minlength=k),
                  rho_s if rho_s is not None and len(rho_s) == k else None)

@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from . import accuracy
+from .appearance.rgb_labels import labels_in_use
 
 # Targets the issues set, shown beside each figure.
 TARGETS = {
@@ -90,16 +91,17 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
         return out
     truth = surface_values(points, obj["vertices"], obj["faces"], obj["cluster"], blend=False)
     k_true = int(obj["cluster"].max()) + 1
-    mapping, acc = accuracy.best_label_matching(refl.labels, truth, len(refl.alpha), k_true)
+    alb = results.get("albedo")
+    labels = labels_in_use(refl, alb)
+    mapping, acc = accuracy.best_label_matching(labels, truth, len(refl.alpha), k_true)
     out["label_accuracy"] = acc
-    out.update(_near_highlight_labels(refl, truth, mapping, points))
+    out.update(_near_highlight_labels(refl, labels, truth, mapping, points))
     alpha_true = np.array([obj["alpha"][obj["cluster"] == c].mean() for c in range(k_true)])
     rel = [float(accuracy.relative_error(refl.alpha[e], alpha_true[t])) for e, t in mapping.items()
            if alpha_true[t] > 0]
     out["alpha"] = [float(a) for a in refl.alpha]
     out["alpha_rel_err"] = rel
     out["alpha_rel_err_max"] = max(rel) if rel else None
-    alb = results.get("albedo")
     if alb is not None:
         rho_d_true = surface_values(points, obj["vertices"], obj["faces"], obj["rho_d"], blend=True)
         seen = alb.seen_count >= 5
@@ -118,7 +120,8 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
 NEAR_HIGHLIGHT_DEG = 10.0
 
 
-def _near_highlight_labels(refl, truth: np.ndarray, mapping: dict, points: np.ndarray | None = None) -> dict:
+def _near_highlight_labels(refl, labels: np.ndarray, truth: np.ndarray, mapping: dict,
+                           points: np.ndarray | None = None) -> dict:
     """Label accuracy over the points whose leaf buffer saw a half vector within
     NEAR_HIGHLIGHT_DEG of its normal, with the labels matched as for all points, and those
     points' share: what the IR samples can tell apart, beside what neighbours had to fill in
@@ -134,7 +137,7 @@ def _near_highlight_labels(refl, truth: np.ndarray, mapping: dict, points: np.nd
     near = near_leaf[refl.leaf_of_point]
     out = {"near_highlight_share": float(near.mean())}
     if near.any():
-        mapped = np.array([mapping.get(int(e), -1) for e in range(len(refl.alpha))])[refl.labels[near]]
+        mapped = np.array([mapping.get(int(e), -1) for e in range(len(refl.alpha))])[labels[near]]
         out["label_accuracy_near_highlight"] = float((mapped == truth[near]).mean())
         if points is not None:
             out["label_accuracy_spread"] = accuracy.spread_label_oracle(points, truth, refl.leaf_of_point, near_leaf)

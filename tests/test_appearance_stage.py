@@ -42,7 +42,7 @@ class FlatScene:
                 yield Frame(i, k / 30.0, "albedo", s, data)
 
 
-def _ctx(integrator="fast", checkpoint=None, checkpoint_every=2):
+def _ctx(integrator="fast", checkpoint=None, checkpoint_every=2, **albedo_options):
     g = np.linspace(-0.05, 0.05, 20)
     x, y = np.meshgrid(g, g)
     pts = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1).astype(np.float32)
@@ -51,9 +51,12 @@ def _ctx(integrator="fast", checkpoint=None, checkpoint_every=2):
     src = FlatScene()
     geo = types.SimpleNamespace(points_board=pts, normals_board=nrm, frame_ids=np.array(sorted(src.poses)),
                                 T_board_depth=np.stack([src.poses[i] for i in sorted(src.poses)]))
-    refl = types.SimpleNamespace(labels=np.zeros(len(pts), np.int32), alpha=np.float32([0.2]))
+    k = int(albedo_options.pop("clusters", 1))
+    refl = types.SimpleNamespace(labels=(np.arange(len(pts)) % k).astype(np.int32),
+                                 alpha=np.float32([0.2, 0.05, 0.5][:k]))
     env = types.SimpleNamespace(env_squares=np.full((2, 32, 32, 3), 2.0, np.float32))
-    st = Settings(n_points=1000, integrator=integrator, options={"albedo": {"checkpoint_every": checkpoint_every}})
+    st = Settings(n_points=1000, integrator=integrator,
+                  options={"albedo": {"checkpoint_every": checkpoint_every, **albedo_options}})
     return StageContext("albedo", src, st, {"geometry": geo, "reflectance": refl, "environment": env},
                         checkpoint=checkpoint)
 
@@ -103,6 +106,23 @@ def test_resume_from_checkpoint_gives_the_same_result(rho_s_pass):
     resumed, _ = _run(run_albedo(_ctx(checkpoint=ck)))
     assert np.allclose(resumed.rho_d, full.rho_d) and np.allclose(resumed.rho_s, full.rho_s, atol=1e-6)
     assert resumed.rho_s_count.tolist() == full.rho_s_count.tolist()
+
+
+def test_rgb_labels_pass_resumes_and_keeps_labels_the_frames_cannot_tell():
+    # Two clusters on a flat, diffuse scene: no sample favours either lobe, so no point moves;
+    # passes rho_d, rho_s, rho_s, rho_d, rho_s, labels, rho_s, stopped inside the labels pass.
+    full, _ = _run(run_albedo(_ctx(clusters=2, rgb_labels=0.5)))
+    assert full.n_relabelled == 0 and full.labels.tolist() == (np.arange(len(full.labels)) % 2).tolist()
+    ctx = _ctx(clusters=2, rgb_labels=0.5)
+    _run(run_albedo(ctx), stop_after=5 * N_SHOTS + 3)
+    ck = {k: (np.array(v) if isinstance(v, np.ndarray) else v) for k, v in ctx.checkpoint.items()}
+    assert ck["pass"] == 5 and ck["lab_w"].sum() > 0
+    resumed, _ = _run(run_albedo(_ctx(checkpoint=ck, clusters=2, rgb_labels=0.5)))
+    assert np.allclose(resumed.rho_s, full.rho_s, atol=1e-6) and resumed.labels.tolist() == full.labels.tolist()
+    # off by default: the result carries no labels of its own
+    assert len(_run(run_albedo(_ctx(clusters=2)))[0].labels) == 0
+    with pytest.raises(ValueError, match="rgb_labels"):
+        _run(run_albedo(_ctx(rgb_labels=-1)))
 
 
 def test_missing_environment_is_reported():

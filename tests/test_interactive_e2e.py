@@ -113,6 +113,27 @@ def test_painting_round_trip_moves_points_and_refits_alpha(scanned, blender):
     assert not scene.appfusion.painting
 
 
+def test_painting_starts_from_the_albedo_stage_s_labels_and_then_owns_them(scanned):
+    import dataclasses
+
+    from appfusion.appfusion_addon import painting, runner
+    from appfusion.core.appearance.rgb_labels import labels_in_use
+
+    scene, _, _ = scanned
+    res = runner.live_scan(scene).session.results
+    refl, alb = res["reflectance"], res["albedo"]
+    k = len(refl.alpha)
+    rgb = np.asarray(refl.labels, np.int32).copy()
+    rgb[:20] = (rgb[:20] + 1) % k                       # what an rgb_labels pass moved
+    alb_rgb = dataclasses.replace(alb, labels=rgb)
+    painted = rgb.copy()
+    painted[20:30] = (painted[20:30] + 1) % k            # the user paints ten more points
+    out, new_alb, n = painting.refit(refl, alb_rgb, painted)
+    assert n == 10                                       # counted against the labels in use
+    assert np.array_equal(out.labels, painted)           # the relabelled points moved too
+    assert len(new_alb.labels) == 0 and np.array_equal(labels_in_use(out, new_alb), painted)
+
+
 def test_saved_blend_reopens_and_resumes(scanned, blender, tmp_path, recording):
     from appfusion.appfusion_addon import runner
 

@@ -68,13 +68,13 @@ def test_near_highlight_labels_use_the_all_points_matching():
     truth = np.array([0, 0, 1, 1, 1, 0])
     refl = types.SimpleNamespace(leaf_sums=sums, leaf_of_point=np.array([0, 0, 0, 1, 1, 1]),
                                  labels=np.array([1, 1, 1, 0, 0, 0]), alpha=np.array([0.1, 0.3]), w_min=2.0)
-    fig = report._near_highlight_labels(refl, truth, {0: 1, 1: 0})
+    fig = report._near_highlight_labels(refl, refl.labels, truth, {0: 1, 1: 0})
     assert fig["near_highlight_share"] == 0.5
     assert abs(fig["label_accuracy_near_highlight"] - 2 / 3) < 1e-12   # points 0, 1 right, 2 wrong
     assert "label_accuracy_spread" not in fig
     # With the points: leaf 0 right, leaf 1 takes leaf 0's majority (0): only point 5 of it right.
     pts = np.c_[np.arange(6.0), np.zeros(6), np.zeros(6)]
-    spread = report._near_highlight_labels(refl, truth, {0: 1, 1: 0}, pts)["label_accuracy_spread"]
+    spread = report._near_highlight_labels(refl, refl.labels, truth, {0: 1, 1: 0}, pts)["label_accuracy_spread"]
     assert abs(spread - 4 / 6) < 1e-12
     assert report._near_highlight_labels(types.SimpleNamespace(leaf_sums=np.zeros(0), leaf_of_point=np.zeros(0)),
-                                         truth, {}) == {}
+                                         np.zeros(0), truth, {}) == {}

@@ -39,9 +39,15 @@ change least with the view;
 on the saved Fig. 7 session its down-facing alpha 0.22 cluster read rho_s 44.8 % low with 1024
 a frame and 29.9 % with the rate (docs/accuracy.md). D is evaluated once per point.
 
+Option ``rgb_labels`` (a margin, default 0: off) adds a labels pass and a last rho_s pass: the
+points whose IR label was a guess are labelled from their RGB samples where one cluster's lobe
+explains them clearly better than the others (:mod:`.rgb_labels`; at most
+``rgb_label_samples`` points a frame, default RGB_LABEL_SAMPLES, each with S for every
+cluster). The result's ``labels`` are then those, and the asset uses them.
+
 Options (``Settings.options["albedo"]``): rho_s_samples, rho_s_fit, refine, percentile (default
-0.1, the paper's), refine_trim, robust_k, min_cos (grazing samples rejected, default 0.3), checkpoint_every
-(frames, default 20).
+0.1, the paper's), refine_trim, robust_k, min_cos (grazing samples rejected, default 0.3), rgb_labels,
+rgb_label_samples, checkpoint_every (frames, default 20).
 """
 from __future__ import annotations
 
@@ -59,10 +65,14 @@ from ..lighting.white_calib import SATURATED, reference_white
 from ..session import Progress, StageContext
 from ..shading.integrator import make_integrator
 from .rho_d import RhoDHistogram
+from .rgb_labels import LabelSums, relabel
 from .rho_s import ESTIMATORS, MIN_WITHIN_POINTS, RhoSSums, biweight
 
 STAGE = "albedo"
 RHO_S_SAMPLES = 1024
+# The labels pass evaluates S for every cluster: this many points a frame (all of them in the
+# virtual Kinect's frames; at 8192, fewer reach the margin: three-materials' labels 0.938, not 0.945).
+RGB_LABEL_SAMPLES = 40_000
 # The rates make pass 1's average frame draw this share of the per-frame budget, which caps
 # every frame (S in one block of it): a frame showing a third more than the average still
 # draws at the rates, and only busier ones are cut back.
@@ -86,6 +96,10 @@ class AlbedoResult:
     n_frames: int = 0
     # (K,) bool: rho_s is the within-point estimate (else eq. 8's, see :mod:`.rho_s`)
     rho_s_within: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    # (N,) int32 the labels rho_s is for when ``rgb_labels`` relabelled (else empty: the
+    # reflectance stage's), and how many points the RGB frames moved
+    labels: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    n_relabelled: int = 0
 
 
 def linear_lut(meta: dict) -> np.ndarray:
@@ -181,9 +195,13 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     if not 0.0 <= trim <= 0.5:
         raise ValueError(f"albedo option refine_trim={trim}: must be between 0 and 0.5")
     every = int(opt("checkpoint_every", 20))
-    labels = np.asarray(refl.labels, np.int32)
+    rgb_margin = float(opt("rgb_labels", 0.0))
+    label_cap = int(opt("rgb_label_samples", RGB_LABEL_SAMPLES))
+    if rgb_margin < 0:
+        raise ValueError(f"albedo option rgb_labels={rgb_margin}: must be >= 0 (0: off)")
+    labels_ir = np.asarray(refl.labels, np.int32)
     alpha = np.asarray(refl.alpha, np.float32)
-    n_pts = len(labels)
+    n_pts = len(labels_ir)
     if len(geo.points_board) != n_pts:
         raise ValueError(f"albedo: reflectance labels ({n_pts}) and geometry points "
                          f"({len(geo.points_board)}) disagree")
@@ -194,10 +212,12 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     # A robust rho_s pass comes before the first refinement: that rho_s sets what the refined
     # rho_d takes out, and the first rho_s, with no model to weigh against, is not robust.
     passes = ["rho_d", "rho_s"] + (["rho_s"] if refine and robust_k > 0 else []) + ["rho_d", "rho_s"] * refine
+    if rgb_margin > 0:
+        passes += ["labels", "rho_s"]
 
     ck = ctx.checkpoint or {}
-    if "sy" in ck and any(name not in ck for name in (*RhoSSums.__dataclass_fields__, "cluster_counts")):
-        ctx.warn("albedo: the checkpoint predates the per-point rho_s sums or the per-cluster draw rates; "
+    if "sy" in ck and any(name not in ck for name in (*RhoSSums.__dataclass_fields__, "cluster_counts", "labels_now")):
+        ctx.warn("albedo: the checkpoint predates the per-point rho_s sums, the per-cluster draw rates or the labels; "
                  "the stage starts again")
         ck = {}
     state = {"pass": int(ck.get("pass", 0)), "next_frame": int(ck.get("next_frame", 0)),
@@ -211,11 +231,15 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     rho_s = ck.get("rho_s", np.zeros((len(alpha), 3), np.float32))
     # pass 1's registered samples per cluster: the rates of the rho_s draws (even_rates)
     cluster_counts = ck.get("cluster_counts", np.zeros(len(alpha), np.int64)).astype(np.int64)
+    labels = np.asarray(ck.get("labels_now", labels_ir), np.int32)
+    lab_sums = (LabelSums(**{name: ck["lab_" + name] for name in LabelSums.__dataclass_fields__})
+                if "lab_w" in ck else None)       # made when the labels pass starts
 
     def save():
         # Copies: the running arrays keep changing in place after the checkpoint is taken.
         arrays = {"counts": hist.counts, "seen": hist.seen, **sums.arrays, "rho_d": rho_d, "seen_mask": seen,
-                  "rho_s": rho_s, "cluster_counts": cluster_counts}
+                  "rho_s": rho_s, "cluster_counts": cluster_counts, "labels_now": labels,
+                  **({"lab_" + k: v for k, v in lab_sums.arrays.items()} if lab_sums is not None else {})}
         ctx.save_checkpoint({**state, **{k: np.array(v) for k, v in arrays.items()}})
 
     pending: list[RhoSDraw] = []    # the last pass-2 frame's draw, its S still computing
@@ -233,6 +257,8 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
         if state["done_in_pass"] == 0 and state["pass"] > 0:
             if kind == "rho_d":
                 hist = RhoDHistogram.empty(n_pts)
+            elif kind == "labels":
+                lab_sums = LabelSums.empty(len(alpha), n_pts)
             else:
                 sums = RhoSSums.empty(len(alpha), n_pts)
         for depth_fr, rgb_fr in paired_with_depth(ctx.source.frames(STAGE, ("depth", "rgb"), state["next_frame"]),
@@ -245,7 +271,10 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                     state["n_no_reference"] += counts["no_reference"]
                     state["n_frames"] += 1
                     cluster_counts += np.bincount(labels[idx], minlength=len(alpha))
-                if kind == "rho_d":
+                if kind == "labels":
+                    add_label_samples(lab_sums, frames, integ, idx, L, eye, int(rgb_fr.i), seen, D, rho_d,
+                                      len(alpha), label_cap, budget)
+                elif kind == "rho_d":
                     y = L
                     if with_spec:
                         S = _waited(_specular(integ, frames.N[idx], frames.view_dirs(idx, eye), labels[idx],
@@ -267,7 +296,7 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                 if kind == "rho_d":
                     r, _ = hist.trimmed_mean(trim) if with_spec else hist.percentile(q)
                     preview = {"rho_d": r, "colour": np.clip(r * D, 0, None).astype(np.float32)}
-                else:
+                elif kind == "rho_s":
                     rs = sums.solve(estimator, labels)[0]
                     preview = {"rho_d": rho_d, "rho_s": rs,
                                "colour": (rho_d * D + rs[labels] * D).astype(np.float32)}
@@ -280,6 +309,8 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
         add_pending()
         if kind == "rho_d":
             rho_d, seen = hist.trimmed_mean(trim) if with_spec else hist.percentile(q)
+        elif kind == "labels":
+            labels = relabel(labels_ir, lab_sums.costs(rho_s), lab_sums.w, rgb_margin)
         else:
             rho_s = sums.solve(estimator, labels)[0]
         state["pass"] += 1
@@ -301,9 +332,29 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     if len(few):
         ctx.warn(f"albedo: cluster(s) {few.tolist()} had fewer than {MIN_WITHIN_POINTS} points seen twice in "
                  "pass 2: their rho_s is eq. 8's, with rho_d fixed")
+    moved = int((labels != labels_ir).sum()) if rgb_margin > 0 else 0
     return AlbedoResult(rho_d.astype(np.float32), np.where(seen, hist.seen, 0).astype(np.int32), rho_s,
                         sums.count.copy(), rms, clamped, integ.name, state["n_saturated"],
-                        state["n_no_reference"], state["n_frames"], within)
+                        state["n_no_reference"], state["n_frames"], within,
+                        labels.copy() if rgb_margin > 0 else np.zeros(0, np.int32), moved)
+
+
+def add_label_samples(lab_sums: LabelSums, frames: _Frames, integ, idx: np.ndarray, L: np.ndarray,
+                      eye: np.ndarray, seed: int, seen: np.ndarray, D: np.ndarray, rho_d: np.ndarray,
+                      k: int, cap: int, block: int) -> None:
+    """A labels-pass frame: of its registered samples (idx (M,), L (M, 3), camera centre eye
+    (3,)), those of points with a rho_d (seen (N,)), at most ``cap`` drawn with the frame
+    index as seed, go into ``lab_sums`` with y = L - D rho_d and S for each of the k
+    clusters (in blocks of ``block`` rows)."""
+    keep = np.flatnonzero(seen[idx])
+    if len(keep) > cap:
+        keep = np.sort(np.random.default_rng(seed).choice(keep, cap, replace=False))
+    i = idx[keep]
+    if not len(i):
+        return
+    n, wo = frames.N[i], frames.view_dirs(i, eye)
+    S = np.stack([_waited(_specular(integ, n, wo, np.full(len(i), c, np.int32), block), len(i)) for c in range(k)])
+    lab_sums.add(i, L[keep] - D[i] * rho_d[i], S)
 
 
 @dataclass

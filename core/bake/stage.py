@@ -20,6 +20,7 @@ from typing import Generator
 
 import numpy as np
 
+from ..appearance.rgb_labels import labels_in_use
 from ..exr import write_exr
 from ..session import Progress, StageContext
 from .bake import bake_vertex_labels, bake_vertex_values, fill_unseen, rasterize
@@ -90,11 +91,12 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
     out.mkdir(parents=True, exist_ok=True)
 
     if refl is not None:
-        labels = np.asarray(refl.labels, np.int32)
+        labels = labels_in_use(refl, alb)
+        which = "albedo.labels" if alb is not None and len(getattr(alb, "labels", ())) else "reflectance.labels"
         if labels.shape != (n,):
-            raise ValueError(f"reflectance.labels: shape {labels.shape}, expected ({n},) for the geometry's points")
+            raise ValueError(f"{which}: shape {labels.shape}, expected ({n},) for the geometry's points")
         if n and (labels.min() < 0 or labels.max() >= len(refl.alpha)):
-            raise ValueError(f"reflectance.labels: values outside 0..{len(refl.alpha) - 1}")
+            raise ValueError(f"{which}: values outside 0..{len(refl.alpha) - 1}")
         alpha_k, resid_k, fitted, reasons = fitted_alphas(refl)
         for c in np.flatnonzero(~fitted):
             ctx.warn(f"finalize: cluster {c}: no Ward fit, the default alpha {DEFAULT_ALPHA} is used ({reasons[c]})")
