@@ -92,7 +92,7 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
 
     if refl is not None:
         labels = labels_in_use(refl, alb)
-        which = "albedo.labels" if alb is not None and len(getattr(alb, "labels", ())) else "reflectance.labels"
+        which = "cluster labels (reflectance.labels, or albedo.labels after rgb_labels)"
         if labels.shape != (n,):
             raise ValueError(f"{which}: shape {labels.shape}, expected ({n},) for the geometry's points")
         if n and (labels.min() < 0 or labels.max() >= len(refl.alpha)):
