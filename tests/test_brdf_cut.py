@@ -1,3 +1,4 @@
+import dataclasses
 from functools import lru_cache
 
 import jax
@@ -168,11 +169,8 @@ def test_unscanned_object_says_where_to_scan():
 def test_manual_refinement_refits_without_rescanning():
     tree, sums, truth, cfg = _scanned()
     fc = FitConfig(w_min=2.0, diffuse="fit", bistatic=True)
-    cl = brdf_cut.refresh(tree, sums, 1, cfg, fc)  # one cluster: a mixture of both alphas
-    res = ReflectanceResult(labels=cl.labels, alpha=cl.alpha, alpha_sigma=cl.alpha_sigma, fit_rms=cl.rms,
-                            n_samples=cl.n_samples, fit_ok=cl.ok, rho_s_ir=cl.rho_s, diffuse_ir=cl.diffuse,
-                            leaf_sums=sums, leaf_of_point=tree.leaf_of_point, leaf_diffuse=cl.leaf_diffuse,
-                            res=RES, bistatic=True, diffuse="fit", w_min=2.0)
+    cl = brdf_cut.refresh(tree, sums, 1, cfg, fc, restart=True)  # one cluster: a mixture of both alphas
+    res = ReflectanceResult.from_clusters(cl, tree, sums, cfg, fc)
     assert 0.1 < float(cl.alpha[0]) < 0.35
     # Paint the rough half into a new cluster: both halves get their own alpha back.
     out = reassign(res, np.flatnonzero(truth == 1), 1)
@@ -181,8 +179,27 @@ def test_manual_refinement_refits_without_rescanning():
     assert np.array_equal(res.labels, cl.labels)  # the input is untouched
     with pytest.raises(ValueError, match="cluster=5"):
         reassign(res, [0], 5)
+    assert res.alpha_fit == "shared" and len(res.cut_leaf_lo) == len(cl.cut)
     with pytest.raises(ValueError, match="point_ids"):
         reassign(res, [10**7], 0)
+
+
+def test_refitting_unchanged_clusters_gives_the_stage_s_alphas():
+    """The refit pools each leaf with the stage's pool weight and, for the "shared" alpha_fit,
+    fits one alpha over the cluster's cut nodes, as the stage's last refresh did; pooling every
+    leaf whole instead (a result saved without the cut) reads the smooth cluster 2.6 % apart."""
+    tree, sums, truth, cfg = _scanned()
+    fc = FitConfig(w_min=2.0, diffuse="fit", bistatic=True)
+    cl = brdf_cut.refresh(tree, sums, 2, cfg, fc, restart=True)
+    res = ReflectanceResult.from_clusters(cl, tree, sums, cfg, fc)
+    assert 0.0 < res.leaf_pool.mean() < 1.0      # some leaves are kept out of the pool
+    for c in range(2):
+        out = reassign(res, np.flatnonzero(res.labels == c), c)
+        np.testing.assert_allclose(out.alpha, cl.alpha, rtol=1e-5)
+        np.testing.assert_allclose(out.alpha_sigma, res.alpha_sigma, rtol=1e-4)
+    whole = dataclasses.replace(res, leaf_pool=np.zeros(0, np.float32), alpha_fit="pooled")
+    low = np.argmin(cl.alpha)
+    assert abs(reassign(whole, np.flatnonzero(res.labels == low), low).alpha[low] / cl.alpha[low] - 1) > 0.01
 
 
 def _lobe_buffer(alpha, max_deg, min_deg=0.0, rho_d=0.2, rho_s=0.5, noise=0.002, seed=0, clip_deg=0.0, clip_low=0.0):

@@ -92,10 +92,14 @@ def test_painting_round_trip_moves_points_and_refits_alpha(scanned, blender):
     obj = blender.data.objects["AppFusionScan_paint"]
     attr = obj.data.color_attributes[painting.PAINT_ATTR]
     k = len(before.alpha)
-    # "paint" every vertex of the cluster with the most vertices into the smallest cluster
+    # "paint" every vertex of the cluster with the most points in the stage's pool (those
+    # whose IR samples its alpha was fitted on) into the smallest other cluster
     v_labels = painting.read_labels(obj, k)
-    counts = np.bincount(v_labels, minlength=k)
-    src_c, dst_c = int(np.argmax(counts)), int(np.argmin(counts))
+    pooled = np.bincount(before.labels, weights=before.leaf_pool[before.leaf_of_point], minlength=k)
+    src_c = int(np.argmax(pooled))
+    counts = np.bincount(v_labels, minlength=k).astype(float)
+    counts[src_c] = np.inf
+    dst_c = int(np.argmin(counts))
     col = np.zeros(4 * len(obj.data.vertices), np.float32)
     attr.data.foreach_get("color", col)
     col = col.reshape(-1, 4)

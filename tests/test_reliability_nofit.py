@@ -46,10 +46,7 @@ def test_refitting_an_emptied_cluster_stays_finite():
     sums = np.asarray(hbsab.empty(tree.n_leaves, res8))
     fc = FitConfig(w_min=2.0, diffuse="fit", bistatic=True)
     cl = brdf_cut.refresh(tree, sums, 1, brdf_cut.CutConfig(min_leaf=16), fc)
-    res = ReflectanceResult(labels=cl.labels, alpha=cl.alpha, alpha_sigma=np.ones(1, np.float32), fit_rms=cl.rms,
-                            n_samples=cl.n_samples, fit_ok=cl.ok, rho_s_ir=cl.rho_s, diffuse_ir=cl.diffuse,
-                            leaf_sums=sums, leaf_of_point=tree.leaf_of_point, leaf_diffuse=np.zeros(0, np.float32),
-                            res=res8, bistatic=True, diffuse="fit", w_min=2.0)
+    res = ReflectanceResult.from_clusters(cl, tree, sums, brdf_cut.CutConfig(min_leaf=16), fc)
     out = reassign(res, np.arange(len(p)), 1)  # every point into a new cluster: cluster 0 is emptied
     assert len(out.alpha) == 2 and non_finite(out) == []
     np.testing.assert_array_equal(out.alpha_sigma, np.float32(ALPHA_SIGMA_UNDETERMINED))

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache, partial
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -287,12 +288,17 @@ class Clusters:
     messages: list[str] = field(default_factory=list)
 
 
-def range_sums(leaf_sums: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def range_sums(leaf_sums: np.ndarray, lo: np.ndarray, hi: np.ndarray, leaf_w: np.ndarray | None = None
+               ) -> np.ndarray:
     """Sums (n, E, NCH) of the leaf buffers (L, E, NCH) over the leaf ranges lo..hi-1 (n,),
-    one contiguous slab each (a cut's nodes), in a single pass over the buffers."""
+    one contiguous slab each (a cut's nodes), in a single pass over the buffers; each leaf
+    weighted by leaf_w (L,) when given."""
     out = np.empty((len(lo),) + leaf_sums.shape[1:], np.float32)
     for j, (a, b) in enumerate(zip(lo, hi)):
-        leaf_sums[a:b].sum(0, out=out[j])
+        if leaf_w is None:
+            leaf_sums[a:b].sum(0, out=out[j])
+        else:
+            out[j] = np.tensordot(leaf_w[a:b], leaf_sums[a:b], 1)
     return out
 
 
@@ -400,10 +406,10 @@ def cluster_sums(leaf_sums: np.ndarray, leaf_weights: np.ndarray, leaf_diffuse: 
     return out
 
 
-def pool_weights(leaf_label: np.ndarray, leaf_pool: np.ndarray, k: int) -> np.ndarray:
-    """Leaf weights (L, k) for :func:`cluster_sums`: each leaf in its cluster with its pool
-    weight; a cluster with no pooled leaf falls back to all its leaves."""
-    member = np.eye(k, dtype=np.float32)[leaf_label]
+def pool_weights(member: np.ndarray, leaf_pool: np.ndarray) -> np.ndarray:
+    """Leaf weights (L, k) for :func:`cluster_sums` from each leaf's share in each cluster
+    (L, k): that share times the leaf's pool weight (L,); a cluster with no pooled leaf falls
+    back to all its leaves."""
     w = member * leaf_pool[:, None]
     empty = w.sum(0) == 0
     w[:, empty] = member[:, empty]
@@ -416,6 +422,21 @@ def fit_clusters(leaf_sums: np.ndarray, leaf_weights: np.ndarray, fit_cfg: FitCo
     taken out, the fit's own diffuse is a free residual offset."""
     cfg = fit_cfg if leaf_diffuse is None else FitConfig(**{**fit_cfg.__dict__, "diffuse": "fit"})
     return fit_batch(cluster_sums(leaf_sums, leaf_weights, leaf_diffuse), cfg)
+
+
+def shared_alphas(alpha: np.ndarray, alpha_sigma: np.ndarray, ok: np.ndarray,
+                  node_sums: Callable[[int], np.ndarray], min_alpha: float, fit_cfg: FitConfig
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The clusters' alphas and sigmas (k,) with each holding pooled fit at or above
+    ``min_alpha`` (``CutConfig.shared_min_alpha``) replaced by the shared fit over its nodes' buffers,
+    ``node_sums(j)`` (n, E, NCH) (:func:`.fit.fit_shared_alpha`, started from the pooled
+    alpha); a shared fit whose cost does not curve keeps the pooled one."""
+    alpha, alpha_sigma = alpha.astype(np.float32), alpha_sigma.astype(np.float32)
+    for j in np.flatnonzero(ok & (alpha >= min_alpha)):
+        a, sigma = fit_shared_alpha(node_sums(int(j)), float(alpha[j]), fit_cfg)
+        if np.isfinite(sigma):
+            alpha[j], alpha_sigma[j] = a, sigma
+    return alpha, alpha_sigma
 
 
 @partial(jax.jit, static_argnames=("res", "subsamples"))
@@ -643,7 +664,7 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     else:
         leaf_pool = np.ones(len(leaf_label), bool)
     leaf_pool = leaf_pool.astype(np.float32)
-    weights = pool_weights(leaf_label, leaf_pool, k)
+    weights = pool_weights(np.eye(k, dtype=np.float32)[leaf_label], leaf_pool)
     # Pool the cut nodes' sums rather than the leaves' when every node's leaves share one
     # weight (the usual case: the same sums, without another pass over all leaf buffers).
     node_w = weights[tree.leaf_lo[cut]]
@@ -655,10 +676,9 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     ok, at_cap = ok & (n_rel > 0), at_cap & (n_rel > 0)
     alpha, alpha_sigma = r["alpha"].astype(np.float32), r["alpha_sigma"].astype(np.float32)
     if cfg.alpha_fit == "shared" and restart:
-        for j in np.flatnonzero(ok & (alpha >= cfg.shared_min_alpha)):
-            a, sigma = fit_shared_alpha(cut_sums[np.flatnonzero(node_w[:, j] > 0)], float(alpha[j]), fit_cfg)
-            if np.isfinite(sigma):      # else the pooled fit's stands
-                alpha[j], alpha_sigma[j] = a, sigma
+        alpha, alpha_sigma = shared_alphas(alpha, alpha_sigma, ok,
+                                           lambda j: cut_sums[np.flatnonzero(node_w[:, j] > 0)],
+                                           cfg.shared_min_alpha, fit_cfg)
     cut_label = leaf_label[tree.leaf_lo[cut]]
     for j in np.flatnonzero(at_cap):
         nodes = cut[cut_label == j]

@@ -52,9 +52,13 @@ class ReflectanceResult:
     sigma is ALPHA_SIGMA_UNDETERMINED); n_samples (K,) int64; fit_ok (K,) bool (False: alpha
     is not a measurement, see ``messages``); rho_s_ir, diffuse_ir (K,) in the buffers' relative units;
     leaf_sums (L, res^2, NCH) float32, leaf_of_point (N,) int32 and leaf_diffuse (L,) the
-    diffuse level taken out of each leaf before pooling ((0,): none) (for :mod:`.refine`);
-    the settings the fit used (res, bistatic, diffuse, w_min, percentile) and the IR
-    calibration (gamma, background).
+    diffuse level taken out of each leaf before pooling ((0,): none); for :mod:`.refine` to
+    refit as the stage fitted, leaf_pool (L,) float32 the weight of each leaf's buffer in its
+    cluster's fit ((0,): every leaf whole), cut_leaf_lo / cut_leaf_hi (C,) int32 the leaf
+    ranges of the cut's nodes, and the cut's alpha_fit and shared_min_alpha
+    (:class:`.brdf_cut.CutConfig`; a result saved before these were kept reads as "pooled"
+    over every leaf); the settings the fit used (res, bistatic, diffuse, w_min, percentile)
+    and the IR calibration (gamma, background).
     """
 
     labels: np.ndarray
@@ -68,6 +72,11 @@ class ReflectanceResult:
     leaf_sums: np.ndarray
     leaf_of_point: np.ndarray
     leaf_diffuse: np.ndarray
+    leaf_pool: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    cut_leaf_lo: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    cut_leaf_hi: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    alpha_fit: str = "pooled"
+    shared_min_alpha: float = 0.06
     res: int = 32
     bistatic: bool = True
     diffuse: str = "fit"
@@ -77,6 +86,22 @@ class ReflectanceResult:
     background: float = 0.0
     n_frames: int = 0
     messages: list = field(default_factory=list)
+
+    @classmethod
+    def from_clusters(cls, cl: brdf_cut.Clusters, tree: brdf_cut.CutTree, leaf_sums: np.ndarray,
+                      cut: brdf_cut.CutConfig, fit_cfg: FitConfig, **rest) -> "ReflectanceResult":
+        """The result of the clustering ``cl`` of ``tree``'s leaf buffers (L, E, NCH), made
+        with ``cut`` and ``fit_cfg``; rest: gamma, background, n_frames, messages."""
+        return cls(
+            labels=cl.labels.astype(np.int32), alpha=cl.alpha, alpha_sigma=determined_sigma(cl.alpha_sigma),
+            fit_rms=cl.rms, n_samples=cl.n_samples, fit_ok=cl.ok, rho_s_ir=cl.rho_s, diffuse_ir=cl.diffuse,
+            leaf_sums=np.asarray(leaf_sums), leaf_of_point=tree.leaf_of_point,
+            leaf_diffuse=cl.leaf_diffuse if cl.leaf_diffuse is not None else np.zeros(0, np.float32),
+            leaf_pool=cl.leaf_pool if cl.leaf_pool is not None else np.zeros(0, np.float32),
+            cut_leaf_lo=tree.leaf_lo[cl.cut].astype(np.int32), cut_leaf_hi=tree.leaf_hi[cl.cut].astype(np.int32),
+            alpha_fit=cut.alpha_fit, shared_min_alpha=float(cut.shared_min_alpha),
+            res=int(round(np.asarray(leaf_sums).shape[1] ** 0.5)), bistatic=fit_cfg.bistatic,
+            diffuse=fit_cfg.diffuse, w_min=fit_cfg.w_min, percentile=fit_cfg.percentile, **rest)
 
     def fit_config(self) -> FitConfig:
         return FitConfig(w_min=self.w_min, diffuse=self.diffuse, percentile=self.percentile,
@@ -242,15 +267,9 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
     yield Progress(STAGE, 1.0, _summary(clusters, n_frames),
                    preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist()},
                    warnings=messages)
-    return ReflectanceResult(
-        labels=clusters.labels.astype(np.int32), alpha=clusters.alpha,
-        alpha_sigma=determined_sigma(clusters.alpha_sigma),
-        fit_rms=clusters.rms, n_samples=clusters.n_samples, fit_ok=clusters.ok, rho_s_ir=clusters.rho_s,
-        diffuse_ir=clusters.diffuse, leaf_sums=np.asarray(leaf_sums), leaf_of_point=tree.leaf_of_point,
-        leaf_diffuse=(clusters.leaf_diffuse if clusters.leaf_diffuse is not None else np.zeros(0, np.float32)),
-        res=opt.res, bistatic=opt.bistatic, diffuse=opt.diffuse, w_min=opt.w_min,
-        percentile=fit_cfg.percentile, gamma=gamma, background=float(bg), n_frames=n_frames,
-        messages=messages + sorted(warned))
+    return ReflectanceResult.from_clusters(clusters, tree, leaf_sums, opt.cut, fit_cfg, gamma=gamma,
+                                           background=float(bg), n_frames=n_frames,
+                                           messages=messages + sorted(warned))
 
 
 def _coverage(coverage: np.ndarray) -> dict:
