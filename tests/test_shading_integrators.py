@@ -60,6 +60,21 @@ def test_fast_close_to_exact(env):
     assert fa.nbytes < 2e6
 
 
+def test_fast_gives_rows_facing_away_zero_and_leaves_the_others_as_they_were(env):
+    """Rows facing away from their view are sorted last and not computed (a caller pads its
+    blocks with them): S there is 0, and the other rows read what they read alone."""
+    fa = make_integrator("fast", env, ALPHAS)
+    n, v = _queries(300, seed=4)
+    c = np.arange(len(n)) % len(ALPHAS)
+    alone = np.asarray(fa.specular(n, v, c))
+    front = np.arange(0, 3 * len(n), 3)
+    nn, vv, cc = np.repeat(n, 3, 0), np.repeat(-v, 3, 0), np.repeat(c, 3)
+    vv[front] = v
+    mixed = np.asarray(fa.specular(nn, vv, cc))
+    np.testing.assert_allclose(mixed[front], alone, rtol=1e-5, atol=1e-7)
+    assert np.all(np.delete(mixed, front, 0) == 0.0)
+
+
 def test_split_peaks_known_answer():
     env = np.full((2, 16, 16, 3), 0.5, np.float32)
     env[0, 3:5, 7:9] = [40.0, 20.0, 10.0]      # a 2 x 2 lamp, 4 texels of 512

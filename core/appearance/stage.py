@@ -477,7 +477,8 @@ def per_cluster_draw(labels: np.ndarray, budget: int, priority: np.ndarray) -> n
 def _specular(integ, n: np.ndarray, wo: np.ndarray, cluster: np.ndarray, cap: int) -> list:
     """S for M samples (M, 3) each, in fixed-size blocks of ``cap`` (one compiled shape),
     dispatched and not waited for: -> the blocks' results, (cap, 3) jax arrays, for
-    :func:`_waited`."""
+    :func:`_waited`. The padding rows face away from their view (S = 0), which the fast
+    integrator does not compute."""
     blocks = []
     for a in range(0, len(n), cap):
         b = min(a + cap, len(n))
@@ -485,7 +486,7 @@ def _specular(integ, n: np.ndarray, wo: np.ndarray, cluster: np.ndarray, cap: in
         nn = np.pad(n[a:b], ((0, pad), (0, 0)), constant_values=0.0)
         nn[b - a:, 2] = 1.0
         ww = np.pad(wo[a:b], ((0, pad), (0, 0)), constant_values=0.0)
-        ww[b - a:, 2] = 1.0
+        ww[b - a:, 2] = -1.0
         blocks.append(integ.specular(nn, ww, np.pad(cluster[a:b], (0, pad))))
     return blocks
 

@@ -230,22 +230,26 @@ class FastIntegrator:
         """S(n, wo; alpha[cluster]) for (M, 3), (M, 3), (M,) int -> (M, 3); 0 where n.wo <= 0.
 
         Rows are padded to a power of two (>= 256, few compiled shapes) after sorting the
-        broad lobes first; only the chunks holding real rows are computed. The rows are put
-        back in order on the device, so the result is not waited for here (jax dispatches
-        asynchronously): a caller can register the next frame meanwhile.
+        broad lobes first, then the sharp ones, then the rows facing away (S = 0); only the
+        chunks holding rows of the first two kinds are computed, so a caller may pad its own
+        blocks with rows facing away at no cost. The rows are put back in order on the
+        device, so the result is not waited for here (jax dispatches asynchronously): a
+        caller can register the next frame meanwhile.
         """
         n, wo = np.asarray(n, np.float32), np.asarray(wo, np.float32)
         cluster = np.asarray(cluster, np.int32)
         m = len(n)
-        broad = np.asarray(self.alphas)[cluster] >= COARSE_MIN_ALPHA
-        order = np.argsort(~broad, kind="stable")
+        front = (n * wo).sum(1) > 0
+        kind = np.where(front, np.where(np.asarray(self.alphas)[cluster] >= COARSE_MIN_ALPHA, 0, 1), 2)
+        order = np.argsort(kind, kind="stable")
         cap = max(256, 1 << max(m - 1, 0).bit_length())
         pad = ((0, cap - m), (0, 0))
         c, p = self.coarse, self.peaks
         got = _specular(self.flat, self.res, self.off, self.samples, self.levels, self.alphas, self.albedo,
                         c.dirs, c.l_dw, p.dirs, p.l_dw,
                         np.pad(n[order], pad),
-                        np.pad(wo[order], pad), np.pad(cluster[order], (0, cap - m)), int(broad.sum()), m)
+                        np.pad(wo[order], pad), np.pad(cluster[order], (0, cap - m)), int((kind == 0).sum()),
+                        int(front.sum()))
         back = np.empty(m, np.int32)
         back[order] = np.arange(m, dtype=np.int32)
         return got[back]
