@@ -12,7 +12,8 @@ cut's buffers, with no rescanning.
 rho_s is per cluster in the albedo result and its eq. 8 sums are not kept per point, so a
 cluster's new rho_s is the point-count-weighted mean of its points' former clusters'
 rho_s (exact when a cluster gains or loses points of one material; the albedo stage
-refits it exactly when run again). When the albedo stage relabelled points from the RGB
+refits it exactly when run again), and its standard error that of the mix, the former
+clusters' errors taken as independent. When the albedo stage relabelled points from the RGB
 frames (its option ``rgb_labels``), painting starts from those labels, and once applied the
 painted labels are the reflectance result's and the albedo result's own are dropped.
 """
@@ -121,8 +122,13 @@ def refit(refl, alb, new_labels: np.ndarray):
     mix = np.zeros((k_new, k_old))
     np.add.at(mix, (np.asarray(out.labels, np.int64), old), 1.0)
     rs_old = np.asarray(alb.rho_s, np.float64)
-    rho_s = (mix @ rs_old) / np.maximum(mix.sum(1, keepdims=True), 1.0)
-    alb = dataclasses.replace(alb, rho_s=rho_s.astype(np.float32), labels=np.zeros(0, np.int32))
+    share = mix / np.maximum(mix.sum(1, keepdims=True), 1.0)
+    rho_s = share @ rs_old
+    sigma = np.asarray(getattr(alb, "rho_s_sigma", np.zeros((0, 3))), np.float64)
+    # the mix's error, the former clusters' errors taken as independent
+    sigma = np.sqrt((share ** 2) @ sigma ** 2) if len(sigma) == k_old else np.zeros((0, 3))
+    alb = dataclasses.replace(alb, rho_s=rho_s.astype(np.float32), rho_s_sigma=sigma.astype(np.float32),
+                              labels=np.zeros(0, np.int32))
     return out, alb, len(moved)
 
 

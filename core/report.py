@@ -113,6 +113,11 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
         rel_s = [float(np.max(accuracy.relative_error(alb.rho_s[e], rs_true[t]))) for e, t in mapping.items()
                  if np.max(rs_true[t]) > 0]
         out["rho_s_rel_err"] = rel_s
+        sigma = np.asarray(getattr(alb, "rho_s_sigma", np.zeros((0, 3))))
+        if len(sigma) == len(alb.rho_s):
+            # the stage's own uncertainty beside the error, in the same order
+            out["rho_s_rel_sigma"] = [float(np.max(sigma[e]) / max(float(np.max(alb.rho_s[e])), 1e-6))
+                                      for e, t in mapping.items() if np.max(rs_true[t]) > 0]
         out["rho_s_rel_err_max"] = max(rel_s) if rel_s else None
     return out
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from appfusion.core.appearance.rho_d import N_BINS, RhoDHistogram, ratio_bin
-from appfusion.core.appearance.rho_s import RhoSSums, biweight
+from appfusion.core.appearance.rho_s import RhoSSums, biweight, standard_error
 
 
 def test_percentile_of_known_samples():
@@ -143,3 +143,39 @@ def test_within_needs_points_seen_twice_else_falls_back_to_eq8():
         sums.solve("median", labels)
     with pytest.raises(ValueError, match="twice"):
         sums.add(labels[:2], np.array([3, 3]), S[:2], S[:2])
+
+
+def test_standard_error_of_rho_s_matches_the_noise_and_flags_a_cluster_whose_views_agree():
+    # Cluster 0: S changes a lot between a point's views; cluster 1: by 2 % only, as where
+    # the frames never catch a highlight. Same noise (sigma 0.004) and rho_s (0.25).
+    rng = np.random.default_rng(5)
+    n, views, sigma, rho_s = 1000, 8, 0.004, 0.25
+    labels = np.repeat([0, 1], n // 2)
+    base = rng.uniform(0.2, 1.0, (n, 1))
+    spread = np.where(labels == 0, 0.8, 0.02)[:, None]
+    offset = rng.uniform(0.0, 0.3, (n, 1))                 # each point's rho_d error
+    sums = RhoSSums.empty(2, n)
+    Ss = []
+    for _ in range(views):
+        S = base * (1 + spread * rng.uniform(-1, 1, (n, 1))) * np.ones((1, 3))
+        Ss.append(S[:, 0])
+        sums.add(labels, np.arange(n), S, rho_s * S + offset + sigma * rng.standard_normal((n, 3)))
+    rho, _, _, within = sums.solve("within", labels)
+    se = standard_error(sums, rho, within, labels)
+    Ss = np.stack(Ss, 1)
+    for c in (0, 1):
+        rows = Ss[labels == c]
+        want = sigma / np.sqrt(((rows - rows.mean(1, keepdims=True)) ** 2).sum())
+        np.testing.assert_allclose(se[c], want, rtol=0.08)
+        assert np.all(np.abs(rho[c] - rho_s) < 4 * se[c])
+    assert se[1].min() > 20 * se[0].max()
+    # Eq. 8's error where no point-wise offset is left: sigma / sqrt(sum S^2).
+    flat = RhoSSums.empty(1, n)
+    S = rng.uniform(0.2, 1.0, (n, 3))
+    flat.add(np.zeros(n, np.int64), np.arange(n), S, rho_s * S + sigma * rng.standard_normal((n, 3)))
+    rho_p, _, _, used = flat.solve("pooled")
+    np.testing.assert_allclose(standard_error(flat, rho_p, used, None), sigma / np.sqrt((S * S).sum(0))[None], rtol=0.08)
+    # One sample determines nothing.
+    one = RhoSSums.empty(1, 1)
+    one.add(np.zeros(1, np.int64), np.arange(1), np.ones((1, 3)), np.ones((1, 3)))
+    assert np.all(np.isinf(standard_error(one, one.solve("pooled")[0], np.zeros(1, bool), None)))

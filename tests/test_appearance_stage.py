@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from appfusion.core.appearance.stage import (AlbedoResult, even_rates, fill_level, per_cluster_draw, rho_s_draw,
-                                             run_albedo)
+                                             run_albedo, uncertain_messages)
 from appfusion.core.frames import Frame
 from appfusion.core.recording.writer import default_meta
 from appfusion.core.session import Settings, StageContext
@@ -85,7 +85,17 @@ def test_flat_scene_known_albedo(integrator):
     assert res.n_saturated > 0 and res.n_no_reference == 0 and res.n_frames == N_SHOTS
     # Everything is diffuse here: L - D rho_d ~ 0 leaves rho_s ~ 0.
     assert np.all(res.rho_s < 0.05) and res.rho_s_count[0] > 0
+    assert res.rho_s_sigma.shape == (1, 3) and np.all(np.isfinite(res.rho_s_sigma)) and np.all(res.rho_s_sigma >= 0)
     assert any("never seen" in w for w in ctx.warnings)
+
+
+def test_uncertain_rho_s_is_named_with_its_error():
+    rho = np.float32([[0.28, 0.28, 0.28], [0.25, 0.24, 0.20], [0.01, 0.01, 0.01]])
+    sigma = np.float32([[0.002, 0.002, 0.002], [0.02, 0.02, 0.03], [0.002, 0.002, 0.002]])
+    msgs = uncertain_messages(rho, sigma)
+    # cluster 1: 0.03 of 0.25 is 12 %; cluster 2's lobe is too faint to call uncertain
+    assert len(msgs) == 1 and msgs[0].startswith("albedo: cluster 1:") and "12 %" in msgs[0]
+    assert "highlight" in msgs[0]
 
 
 def test_every_frame_reaches_the_rho_s_sums():

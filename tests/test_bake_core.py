@@ -185,11 +185,12 @@ def _ctx(tmp_path, n=3000, with_albedo=True):
     results = {
         "geometry": SimpleNamespace(points_board=p, normals_board=nrm),
         "reflectance": SimpleNamespace(labels=labels, alpha=np.array([0.1, 0.3], np.float32),
-                                       fit_rms=np.array([0.01, 0.02])),
+                                       fit_rms=np.array([0.01, 0.02]), alpha_sigma=np.array([0.004, 0.02])),
     }
     if with_albedo:
         results["albedo"] = SimpleNamespace(rho_d=np.where(seen[:, None] > 0, rho_d, 0), seen_count=seen,
-                                            rho_s=np.array([[0.04, 0.04, 0.04], [0.1, 0.05, 0.0]], np.float32))
+                                            rho_s=np.array([[0.04, 0.04, 0.04], [0.1, 0.05, 0.0]], np.float32),
+                                            rho_s_sigma=np.full((2, 3), 0.003, np.float32))
     settings = Settings(texture_size=256, options={"finalize": {"output_dir": str(tmp_path / "asset")}})
     return StageContext("finalize", None, settings, results, tmp_path), p, rho_d
 
@@ -221,6 +222,7 @@ def test_finalize_stage_writes_the_asset(tmp_path):
     assert clusters[1]["ward_alpha"] == pytest.approx(0.3) and clusters[1]["rho_s"][1] == pytest.approx(0.05)
     assert clusters[1]["principled"]["specular_tint"] == pytest.approx([1.0, 0.5, 0.0])
     assert clusters[0]["fit_residual"] == pytest.approx(0.01)
+    assert clusters[1]["ward_alpha_sigma"] == pytest.approx(0.02) and clusters[0]["rho_s_sigma"] == pytest.approx([0.003] * 3)
     # Albedo where seen matches the field at the texel's 3D point; unseen is filled and marked.
     tm = rasterize(uv, f, 256)
     pos = np.einsum("nk,nkc->nc", tm.bary[tm.covered], v[f[tm.face[tm.covered]]])
@@ -249,3 +251,5 @@ def test_finalize_without_albedo_is_roughness_only(tmp_path):
     assert any("roughness only" in w for w in ctx.warnings)
     assert (out / "roughness.exr").is_file() and not (out / "albedo.exr").exists()
     assert not res.has_albedo
+    clusters = json.loads((out / "clusters.json").read_text())["clusters"]
+    assert all(c["rho_s_sigma"] is None and not c["rho_s_measured"] for c in clusters)

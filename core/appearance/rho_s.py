@@ -107,6 +107,38 @@ class RhoSSums:
         return rho.astype(np.float32), rms.astype(np.float32), clamped.sum(1).astype(np.int32), used
 
 
+def standard_error(sums: RhoSSums, rho: np.ndarray, within: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
+    """The standard error (K, 3) float32 of each cluster's rho_s (K, 3) as :meth:`RhoSSums.solve`
+    gave it (``within`` (K,) bool its estimator per cluster, ``labels`` (N,) the points'
+    clusters; None: every cluster pooled): the residual variance per unit of sample weight
+    over the curvature of the fit, sum_i var_i(S) for "within" (its residuals taken about each
+    point's own mean, one degree of freedom per point seen), sum S^2 for "pooled". A cluster
+    whose S hardly changes between the views that saw it has a large error, whatever its
+    residual: its frames cannot tell rho_s from rho_d. inf where nothing determines it.
+    """
+    k = sums.count.shape[0]
+    rho = np.asarray(rho, np.float64)
+    resid = np.maximum(sums.yy - 2 * rho * sums.sy + rho * rho * sums.ss, 0.0)
+    curv = sums.ss
+    dof = np.repeat(sums.count[:, None] - 1.0, 3, 1)
+    if labels is not None and np.any(within):
+        cov, var, _ = sums.within(labels)
+        p = sums.point_sums
+        pw = p[:, PW]
+        inv = np.where(pw > 0, 1.0 / np.where(pw > 0, pw, 1.0), 0.0)
+        # sum_i of sum_j w (y - mean_i y)^2: the pooled yy less each point's mean part
+        between = np.stack([np.bincount(labels, (p[:, PY] * p[:, PY] * inv)[:, c], minlength=k) for c in range(3)], 1)
+        n_pts = np.stack([np.bincount(labels, (pw[:, c] > 0).astype(np.float64), minlength=k) for c in range(3)], 1)
+        w_sum = np.stack([np.bincount(labels, pw[:, c], minlength=k) for c in range(3)], 1)
+        rw = np.maximum(sums.yy - between - 2 * rho * cov + rho * rho * var, 0.0)
+        resid = np.where(within[:, None], rw, resid)
+        curv = np.where(within[:, None], var, curv)
+        dof = np.where(within[:, None], w_sum - n_pts - 1.0, dof)
+    ok = (curv > 0) & (dof > 0)
+    se = np.sqrt(resid / np.where(ok, dof, 1.0) / np.where(ok, curv, 1.0))
+    return np.where(ok, se, np.inf).astype(np.float32)
+
+
 def biweight(residual: np.ndarray, predicted: np.ndarray, k: float) -> np.ndarray:
     """Tukey's biweight of each sample's residual relative to its predicted radiance,
     (M, 3) each -> (M, 3) in [0, 1]: 0 where |residual| >= k * predicted.

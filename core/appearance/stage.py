@@ -66,10 +66,16 @@ from ..session import Progress, StageContext
 from ..shading.integrator import make_integrator
 from .rho_d import RhoDHistogram
 from .rgb_labels import LabelSums, relabel
-from .rho_s import ESTIMATORS, MIN_WITHIN_POINTS, RhoSSums, biweight
+from .rho_s import ESTIMATORS, MIN_WITHIN_POINTS, RHO_S_MAX, RhoSSums, biweight, standard_error
 
 STAGE = "albedo"
 RHO_S_SAMPLES = 1024
+# A cluster's rho_s is reported uncertain above this relative standard error. On the saved
+# sessions (three presets x 3 seeds) it flags the regions the sweep never shows a highlight:
+# fig7's down-facing band (12-24 %, rho_s 30-65 % off) and spot's hooves at two seeds (7.0 and
+# 5.9 %, 92 and 77 % off); every other cluster reads 0.5-3.8 %, rho_s at most 22 % off.
+RHO_S_UNCERTAIN = 0.05
+RHO_S_NOTICEABLE = 0.05
 # The labels pass evaluates S for every cluster: this many points a frame (all of them in the
 # virtual Kinect's frames; at 8192, fewer reach the margin: three-materials' labels 0.938, not 0.945).
 RGB_LABEL_SAMPLES = 40_000
@@ -100,6 +106,9 @@ class AlbedoResult:
     # reflectance stage's), and how many points the RGB frames moved
     labels: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     n_relabelled: int = 0
+    # (K, 3) float32 one standard error of rho_s (:func:`.rho_s.standard_error`), RHO_S_MAX
+    # where nothing determines it ((0, 3): a result from before it was kept)
+    rho_s_sigma: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
 
 def linear_lut(meta: dict) -> np.ndarray:
@@ -332,11 +341,26 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
     if len(few):
         ctx.warn(f"albedo: cluster(s) {few.tolist()} had fewer than {MIN_WITHIN_POINTS} points seen twice in "
                  "pass 2: their rho_s is eq. 8's, with rho_d fixed")
+    sigma = standard_error(sums, rho_s, within, labels)
+    sigma = np.where(np.isfinite(sigma), sigma, np.float32(RHO_S_MAX)).astype(np.float32)
+    for msg in uncertain_messages(rho_s, sigma):
+        ctx.warn(msg)
     moved = int((labels != labels_ir).sum()) if rgb_margin > 0 else 0
     return AlbedoResult(rho_d.astype(np.float32), np.where(seen, hist.seen, 0).astype(np.int32), rho_s,
                         sums.count.copy(), rms, clamped, integ.name, state["n_saturated"],
                         state["n_no_reference"], state["n_frames"], within,
-                        labels.copy() if rgb_margin > 0 else np.zeros(0, np.int32), moved)
+                        labels.copy() if rgb_margin > 0 else np.zeros(0, np.int32), moved, sigma)
+
+
+def uncertain_messages(rho_s: np.ndarray, sigma: np.ndarray) -> list[str]:
+    """A warning for each cluster whose rho_s (K, 3) has a standard error sigma (K, 3) above
+    RHO_S_UNCERTAIN of its value (of RHO_S_NOTICEABLE when lower: a lobe that faint is
+    measured as absent, not as uncertain)."""
+    top = np.maximum(rho_s.max(1), RHO_S_NOTICEABLE)
+    return [f"albedo: cluster {j}: rho_s {np.round(rho_s[j], 3).tolist()} is uncertain "
+            f"(one standard error {100 * sigma[j].max() / max(float(rho_s[j].max()), 1e-6):.0f} %): its radiance "
+            "hardly changed between the views that saw it, so no highlight was caught; scan it from where a light "
+            "reflects in it" for j in np.flatnonzero(sigma.max(1) > RHO_S_UNCERTAIN * top)]
 
 
 def add_label_samples(lab_sums: LabelSums, frames: _Frames, integ, idx: np.ndarray, L: np.ndarray,

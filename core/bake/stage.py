@@ -7,8 +7,9 @@ and ``["environment"]`` (env_equirect). Writes into
 
 - ``mesh.obj`` (UVs and normals, board frame, metres) and the EXR maps of ``export.MAP_FILES``;
 - ``environment.exr`` when there is an environment;
-- ``clusters.json``: per cluster the Ward α, ρs, the Principled parameters, the point
-  count and the fit residual; a cluster whose α was not fitted (no reflectance result,
+- ``clusters.json``: per cluster the Ward α and ρs with their standard errors
+  (``ward_alpha_sigma``, ``rho_s_sigma``; null where not known), the Principled parameters,
+  the point count and the fit residual; a cluster whose α was not fitted (no reflectance result,
   or too few IR samples) says ``"alpha_fitted": false``, ``"fit_residual": null`` and
   why in ``"no_fit_reason"``, and gets the default α.
 """
@@ -98,17 +99,20 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
         if n and (labels.min() < 0 or labels.max() >= len(refl.alpha)):
             raise ValueError(f"{which}: values outside 0..{len(refl.alpha) - 1}")
         alpha_k, resid_k, fitted, reasons = fitted_alphas(refl)
+        alpha_sigma_k = getattr(refl, "alpha_sigma", None)
         for c in np.flatnonzero(~fitted):
             ctx.warn(f"finalize: cluster {c}: no Ward fit, the default alpha {DEFAULT_ALPHA} is used ({reasons[c]})")
     else:
         ctx.warn(f"finalize: no reflectance result; one cluster with Ward alpha {DEFAULT_ALPHA}")
         labels, alpha_k = np.zeros(n, np.int32), np.array([DEFAULT_ALPHA], np.float32)
         resid_k, fitted, reasons = np.array([NO_FIT]), np.zeros(1, bool), ["no reflectance result"]
+        alpha_sigma_k = None
     k = len(alpha_k)
     if alb is not None:
         rho_d = np.asarray(alb.rho_d, np.float32)
         seen = np.asarray(alb.seen_count) > 0
         rho_s_k = np.asarray(alb.rho_s, np.float32)
+        sigma_k = np.asarray(getattr(alb, "rho_s_sigma", np.zeros((0, 3))), np.float32)
         if rho_d.shape != (n, 3) or seen.shape != (n,):
             raise ValueError(f"albedo.rho_d/seen_count: shapes {rho_d.shape}/{seen.shape}, expected ({n}, 3)/({n},)")
         if rho_s_k.shape != (k, 3):
@@ -117,6 +121,7 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
         ctx.warn("finalize: no albedo result (no RGB frames?): roughness only; "
                  "no albedo or specular maps are written")
         rho_d, seen, rho_s_k = None, np.zeros(n, bool), np.zeros((k, 3), np.float32)
+        sigma_k = np.zeros((0, 3), np.float32)
     yield Progress(STAGE, 0.02, f"ball pivoting {n} points")
 
     mesh = ball_pivot(points, normals)
@@ -158,7 +163,10 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
     count_k = np.bincount(labels, minlength=k)
     clusters = [{
         "id": int(c), "ward_alpha": float(alpha_k[c]), "rho_s": [float(x) for x in rho_s_k[c]],
-        "rho_s_measured": alb is not None, "point_count": int(count_k[c]),
+        "rho_s_measured": alb is not None,
+        "rho_s_sigma": [float(x) for x in sigma_k[c]] if len(sigma_k) == k else None,
+        "ward_alpha_sigma": float(alpha_sigma_k[c]) if alpha_sigma_k is not None and fitted[c] else None,
+        "point_count": int(count_k[c]),
         "alpha_fitted": bool(fitted[c]), "fit_residual": float(resid_k[c]) if fitted[c] else None,
         **({} if fitted[c] else {"no_fit_reason": reasons[c]}),
         "principled": {"roughness": float(params.roughness[c]),
