@@ -121,6 +121,11 @@ def test_refresh_clusters_and_fits_synthetic_scan():
     # A warm-started refresh keeps the label colours.
     again = brdf_cut.refresh(tree, sums, 2, cfg, fc, prev=cl)
     assert (again.labels == cl.labels).mean() > 0.95
+    # ... and refits its clusters from their last fits (a few steps, not the start grid),
+    # landing where a cold fit of the same pools does.
+    pools = brdf_cut.pool_weights(np.eye(2, dtype=np.float32)[again.leaf_label], again.leaf_pool)
+    cold = brdf_cut.fit_clusters(sums, pools, fc, again.leaf_diffuse)
+    np.testing.assert_allclose(again.alpha, cold["alpha"], rtol=2e-3)
     # More clusters than reliable regions: reduced, with a message (leaves outside one
     # small subtree wiped, so only a few nodes stay reliable).
     sub = tree.left[tree.left[tree.left[0]]]

@@ -243,9 +243,18 @@ def _pow2_padded(sums: np.ndarray) -> jnp.ndarray:
     return jnp.asarray(pad)
 
 
-def fit_batch(sums: np.ndarray, cfg: FitConfig = FitConfig()) -> dict[str, np.ndarray]:
-    """:func:`fit_many` over (K, E, NCH) padded to a power of two; numpy outputs (K,)."""
-    return {name: np.asarray(v)[:len(sums)] for name, v in fit_many(_pow2_padded(sums), cfg).items()}
+def fit_batch(sums: np.ndarray, cfg: FitConfig = FitConfig(), start: np.ndarray | None = None
+              ) -> dict[str, np.ndarray]:
+    """:func:`fit_many` over (K, E, NCH) padded to a power of two, or :func:`fit_many_from`
+    when a start (K, 3) is given (the padding rows start at its first row); numpy outputs (K,)."""
+    pad = _pow2_padded(sums)
+    if start is None:
+        got = fit_many(pad, cfg)
+    else:
+        st = np.repeat(np.asarray(start, np.float32)[:1], pad.shape[0], 0)
+        st[:len(sums)] = start
+        got = fit_many_from(pad, jnp.asarray(st), cfg)
+    return {name: np.asarray(v)[:len(sums)] for name, v in got.items()}
 
 
 def cluster_ok(r: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
