@@ -174,7 +174,8 @@ def test_standard_error_of_rho_s_matches_the_noise_and_flags_a_cluster_whose_vie
     S = rng.uniform(0.2, 1.0, (n, 3))
     flat.add(np.zeros(n, np.int64), np.arange(n), S, rho_s * S + sigma * rng.standard_normal((n, 3)))
     rho_p, _, _, used = flat.solve("pooled")
-    np.testing.assert_allclose(standard_error(flat, rho_p, used, None), sigma / np.sqrt((S * S).sum(0))[None], rtol=0.08)
+    np.testing.assert_allclose(standard_error(flat, rho_p, used, None), sigma / np.sqrt((S * S).sum(0))[None],
+                               rtol=0.08)
     # One sample determines nothing.
     one = RhoSSums.empty(1, 1)
     one.add(np.zeros(1, np.int64), np.arange(1), np.ones((1, 3)), np.ones((1, 3)))

@@ -222,7 +222,8 @@ def test_finalize_stage_writes_the_asset(tmp_path):
     assert clusters[1]["ward_alpha"] == pytest.approx(0.3) and clusters[1]["rho_s"][1] == pytest.approx(0.05)
     assert clusters[1]["principled"]["specular_tint"] == pytest.approx([1.0, 0.5, 0.0])
     assert clusters[0]["fit_residual"] == pytest.approx(0.01)
-    assert clusters[1]["ward_alpha_sigma"] == pytest.approx(0.02) and clusters[0]["rho_s_sigma"] == pytest.approx([0.003] * 3)
+    assert clusters[1]["ward_alpha_sigma"] == pytest.approx(0.02)
+    assert clusters[0]["rho_s_sigma"] == pytest.approx([0.003] * 3)
     # Albedo where seen matches the field at the texel's 3D point; unseen is filled and marked.
     tm = rasterize(uv, f, 256)
     pos = np.einsum("nk,nkc->nc", tm.bary[tm.covered], v[f[tm.face[tm.covered]]])
