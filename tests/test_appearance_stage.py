@@ -95,7 +95,7 @@ def test_uncertain_rho_s_is_named_with_its_error():
     msgs = uncertain_messages(rho, sigma)
     # cluster 1: 0.03 of 0.25 is 12 %; cluster 2's lobe is too faint to call uncertain
     assert len(msgs) == 1 and msgs[0].startswith("albedo: cluster 1:") and "12 %" in msgs[0]
-    assert "highlight" in msgs[0]
+    assert "highlight" in msgs[0] and "0.250 / 0.240 / 0.200" in msgs[0]
 
 
 def test_every_frame_reaches_the_rho_s_sums():

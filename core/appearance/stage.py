@@ -72,8 +72,9 @@ STAGE = "albedo"
 RHO_S_SAMPLES = 1024
 # A cluster's rho_s is reported uncertain above this relative standard error. On the saved
 # sessions (three presets x 3 seeds) it flags the regions the sweep never shows a highlight:
-# fig7's down-facing band (12-24 %, rho_s 30-65 % off) and spot's hooves at two seeds (7.0 and
-# 5.9 %, 92 and 77 % off); every other cluster reads 0.5-3.8 %, rho_s at most 22 % off.
+# fig7's down-facing band at every seed (12-24 %, rho_s 30-65 % off) and spot's hooves at seed 2
+# (5.9 %, 77 % off; at seed 0 they read 0.017 +- 0.001, under RHO_S_NOTICEABLE); every other
+# cluster reads 0.5-3.8 %, rho_s at most 22 % off.
 RHO_S_UNCERTAIN = 0.05
 RHO_S_NOTICEABLE = 0.05
 # The labels pass evaluates S for every cluster: this many points a frame (all of them in the
@@ -357,7 +358,7 @@ def uncertain_messages(rho_s: np.ndarray, sigma: np.ndarray) -> list[str]:
     RHO_S_UNCERTAIN of its value (of RHO_S_NOTICEABLE when lower: a lobe that faint is
     measured as absent, not as uncertain)."""
     top = np.maximum(rho_s.max(1), RHO_S_NOTICEABLE)
-    return [f"albedo: cluster {j}: rho_s {np.round(rho_s[j], 3).tolist()} is uncertain "
+    return [f"albedo: cluster {j}: rho_s {' / '.join(f'{x:.3f}' for x in rho_s[j])} is uncertain "
             f"(one standard error {100 * sigma[j].max() / max(float(rho_s[j].max()), 1e-6):.0f} %): its radiance "
             "hardly changed between the views that saw it, so no highlight was caught; scan it from where a light "
             "reflects in it" for j in np.flatnonzero(sigma.max(1) > RHO_S_UNCERTAIN * top)]
