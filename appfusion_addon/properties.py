@@ -38,6 +38,10 @@ class AppFusionCluster(bpy.types.PropertyGroup):
     color: bpy.props.FloatVectorProperty(subtype="COLOR", size=3, min=0.0, max=1.0)
     alpha: bpy.props.FloatProperty(description="Ward roughness alpha")
     rho_s: bpy.props.FloatVectorProperty(size=3, description="Specular intensity (RGB)")
+    rho_s_sigma: bpy.props.FloatProperty(description="One standard error of rho_s, its largest channel "
+                                         "(0: not measured)")
+    rho_s_uncertain: bpy.props.BoolProperty(description="rho_s is uncertain: the RGB frames caught no "
+                                            "highlight of this cluster")
     count: bpy.props.IntProperty(description="Points in the cluster")
 
 

@@ -53,8 +53,9 @@ def reflectance_view(scene, live, refl) -> None:
     labels = labels_in_use(refl, alb).astype(np.int64)
     k = len(refl.alpha)
     rho_s = getattr(alb, "rho_s", None)
-    set_clusters(scene.appfusion, refl.alpha, np.bincount(labels, minlength=k),
-                 rho_s if rho_s is not None and len(rho_s) == k else None)
+    fits = rho_s is not None and len(rho_s) == k
+    set_clusters(scene.appfusion, refl.alpha, np.bincount(labels, minlength=k), rho_s if fits else None,
+                 getattr(alb, "rho_s_sigma", None) if fits else None)
     geo = live.session.results.get("geometry")
     if geo is not None and len(geo.points_board) == len(labels):
         set_colors(_points_object(scene, live, geo.points_board), "af_preview", label_colors(labels, k))
@@ -73,6 +74,11 @@ def _albedo(scene, live, alb) -> None:
     props = scene.appfusion
     for c, rs in zip(props.clusters, alb.rho_s):
         c.rho_s = [float(x) for x in rs]
+    sigma = getattr(alb, "rho_s_sigma", np.zeros((0, 3)))
+    if len(sigma) == len(alb.rho_s) == len(props.clusters):
+        from .runner import set_rho_s_sigma
+
+        set_rho_s_sigma(props, alb.rho_s, sigma)
     geo = live.session.results.get("geometry")
     if geo is not None and len(geo.points_board) == len(alb.rho_d):
         obj = _points_object(scene, live, geo.points_board)

@@ -285,8 +285,9 @@ def add_warning(props, stage: str, text: str) -> None:
     props.warning = text
 
 
-def set_clusters(props, alpha, counts, rho_s=None) -> None:
-    """Cluster rows of the panel: swatch, alpha, rho_s, point count."""
+def set_clusters(props, alpha, counts, rho_s=None, rho_s_sigma=None) -> None:
+    """Cluster rows of the panel: swatch, alpha, rho_s and its standard error (K, 3) when
+    known, point count."""
     alpha = [float(a) for a in alpha]
     counts = list(counts) + [0] * (len(alpha) - len(counts))
     palette = cluster_palette(len(alpha))
@@ -299,6 +300,17 @@ def set_clusters(props, alpha, counts, rho_s=None) -> None:
         c.count, c.color = int(counts[k]), palette[k].tolist()
         if rho_s is not None and k < len(rho_s):
             c.rho_s = [float(x) for x in rho_s[k]]
+    if rho_s is not None and rho_s_sigma is not None and len(rho_s_sigma) == len(rho_s) == len(props.clusters):
+        set_rho_s_sigma(props, rho_s, rho_s_sigma)
+
+
+def set_rho_s_sigma(props, rho_s, rho_s_sigma) -> None:
+    """Each cluster row's rho_s standard error (K, 3) and whether core calls it uncertain."""
+    from ..core.appearance.stage import uncertain_clusters
+
+    flagged = uncertain_clusters(rho_s, rho_s_sigma)
+    for c, sig, bad in zip(props.clusters, np.asarray(rho_s_sigma), flagged):
+        c.rho_s_sigma, c.rho_s_uncertain = float(sig.max()), bool(bad)
 
 
 def apply_progress(props, p: Progress) -> None:

@@ -67,7 +67,9 @@ def draw_clusters(layout, props) -> None:
     for k, c in enumerate(props.clusters):
         r = box.row()
         r.prop(c, "color", text="")
-        r.label(text=f"{k}: α {c.alpha:.3f}  ρs {max(c.rho_s):.3f}  n {c.count}")
+        err = f" ±{c.rho_s_sigma:.3f}" if c.rho_s_sigma > 0 else ""
+        r.label(text=f"{k}: α {c.alpha:.3f}  ρs {max(c.rho_s):.3f}{err}  n {c.count}",
+                icon="ERROR" if c.rho_s_uncertain else "NONE")
     row = box.row(align=True)
     row.operator("appfusion.paint_clusters", icon="BRUSH_DATA")
     if props.painting:

@@ -8,6 +8,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 from appfusion.appfusion_addon.playback import FeedSource  # noqa: E402
+from appfusion.core.appearance.stage import uncertain_clusters  # noqa: E402
 from appfusion.core.recording.reader import RecordingSource  # noqa: E402
 from appfusion.core.session import STAGES, Session, Settings  # noqa: E402
 from test_interactive_support import groundtruth_stages  # noqa: E402
@@ -77,6 +78,14 @@ def test_stage_operators_leave_the_scan_in_blender(scanned, blender):
     if not all(refl.fit_ok):                    # 6 IR frames in all: a cluster may lack samples
         assert any("too few samples" in w.text for w in props.warnings)
     assert any(max(c.rho_s) > 0 for c in props.clusters)
+    # each row carries rho_s's standard error, and the uncertain ones are the stage's warnings
+    alb = runner_live(scene).session.results["albedo"]
+    for c, sig in zip(props.clusters, alb.rho_s_sigma):
+        assert c.rho_s_sigma == pytest.approx(float(sig.max())) and c.rho_s_sigma > 0
+    flagged = [k for k, c in enumerate(props.clusters) if c.rho_s_uncertain]
+    assert flagged == np.flatnonzero(uncertain_clusters(alb.rho_s, alb.rho_s_sigma)).tolist()
+    assert flagged == [k for k in range(len(props.clusters))
+                       if any(w.text.startswith(f"albedo: cluster {k}: rho_s") for w in props.warnings)]
     assert "AppFusionScan" in blender.data.objects and "AppFusionScan_material" in blender.data.materials
     assert (workdir / "asset" / "mesh.obj").is_file()
     assert props.session_dir == str(workdir)

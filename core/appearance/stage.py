@@ -353,15 +353,20 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
                         labels.copy() if rgb_margin > 0 else np.zeros(0, np.int32), moved, sigma)
 
 
-def uncertain_messages(rho_s: np.ndarray, sigma: np.ndarray) -> list[str]:
-    """A warning for each cluster whose rho_s (K, 3) has a standard error sigma (K, 3) above
+def uncertain_clusters(rho_s: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """(K,) bool: the clusters whose rho_s (K, 3) has a standard error sigma (K, 3) above
     RHO_S_UNCERTAIN of its value (of RHO_S_NOTICEABLE when lower: a lobe that faint is
     measured as absent, not as uncertain)."""
-    top = np.maximum(rho_s.max(1), RHO_S_NOTICEABLE)
+    rho_s, sigma = np.asarray(rho_s), np.asarray(sigma)
+    return sigma.max(1) > RHO_S_UNCERTAIN * np.maximum(rho_s.max(1), RHO_S_NOTICEABLE)
+
+
+def uncertain_messages(rho_s: np.ndarray, sigma: np.ndarray) -> list[str]:
+    """A warning for each cluster of :func:`uncertain_clusters`."""
     return [f"albedo: cluster {j}: rho_s {' / '.join(f'{x:.3f}' for x in rho_s[j])} is uncertain "
             f"(one standard error {100 * sigma[j].max() / max(float(rho_s[j].max()), 1e-6):.0f} %): its radiance "
             "hardly changed between the views that saw it, so no highlight was caught; scan it from where a light "
-            "reflects in it" for j in np.flatnonzero(sigma.max(1) > RHO_S_UNCERTAIN * top)]
+            "reflects in it" for j in np.flatnonzero(uncertain_clusters(rho_s, sigma))]
 
 
 def add_label_samples(lab_sums: LabelSums, frames: _Frames, integ, idx: np.ndarray, L: np.ndarray,
