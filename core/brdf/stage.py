@@ -76,7 +76,7 @@ class ReflectanceResult:
     cut_leaf_lo: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     cut_leaf_hi: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     alpha_fit: str = "pooled"
-    shared_min_alpha: float = 0.06
+    shared_min_alpha: float = brdf_cut.CutConfig.shared_min_alpha
     res: int = 32
     bistatic: bool = True
     diffuse: str = "fit"
