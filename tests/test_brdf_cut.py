@@ -294,6 +294,7 @@ def test_split_units_partition_the_nodes_leaves():
 
 def test_cut_config_refuses_unknown_choices():
     for bad, field in (({"alpha_fit": "median"}, "alpha_fit"), ({"pool": "some"}, "pool"),
-                       ({"unreliable": "guess"}, "unreliable")):
+                       ({"unreliable": "guess"}, "unreliable"), ({"smooth_band": -0.1}, "smooth_band"),
+                       ({"smooth": float("nan")}, "smooth"), ({"smooth_neighbours": 0}, "smooth_neighbours")):
         with pytest.raises(ValueError, match=field):
             brdf_cut.CutConfig(**bad)

@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import hbsab, kmeans
-from .fit import FitConfig, cluster_ok, diffuse_level, fit_batch, fit_many, fit_many_from, fit_shared_alpha
+from . import hbsab, kmeans, potts
+from .fit import ALPHA_MIN, FitConfig, cluster_ok, diffuse_level, fit_batch, fit_many, fit_many_from, fit_shared_alpha
 from .ward import ward_retro
 
 
@@ -62,6 +62,14 @@ class CutConfig:
     stage's last: it adds 45-60 ms to a 60-70 ms refresh on the saved full sessions, and
     about 1.5 s of compiling per new power of two of pooled nodes, so the live refreshes
     show the pooled alpha);
+    smooth: the Potts weight of a label change between neighbouring leaves
+    (:mod:`.potts`; 0: off), applied in the stage's last refresh only, after the fits: the
+    leaves the fits pool keep their labels, so the alphas stay as fitted; smooth_keep: the
+    cost, in chi-square units, of a leaf leaving the cut's label; smooth_min_chi: a leaf's
+    own samples count where they tell its best lobe from the next by at least this;
+    smooth_band: how far (relative) a leaf's lobe may stray from its cluster's alpha
+    (:func:`leaf_chi`);
+    smooth_neighbours: the leaves each leaf is joined to;
     restarts, iters:
     k-means seeds and Lloyd iterations of a fresh clustering; seed: its PRNG seed.
     """
@@ -84,6 +92,11 @@ class CutConfig:
     alpha_fit: str = "shared"
     shared_min_alpha: float = 0.06
     vote: int = 12
+    smooth: float = 8.0
+    smooth_keep: float = 1.0
+    smooth_min_chi: float = 1.0
+    smooth_neighbours: int = 8
+    smooth_band: float = 0.2
     restarts: int = 4
     iters: int = 25
     seed: int = 0
@@ -101,6 +114,11 @@ class CutConfig:
             raise ValueError(f"CutConfig.alpha_fit={self.alpha_fit!r}: must be 'pooled' or 'shared'")
         if self.features not in ("buffer", "fit"):
             raise ValueError(f"CutConfig.features={self.features!r}: must be 'buffer' or 'fit'")
+        for name in ("smooth", "smooth_keep", "smooth_min_chi", "smooth_band"):
+            if not float(getattr(self, name)) >= 0:
+                raise ValueError(f"CutConfig.{name}={getattr(self, name)}: must be >= 0")
+        if int(self.smooth_neighbours) < 1:
+            raise ValueError(f"CutConfig.smooth_neighbours={self.smooth_neighbours}: must be >= 1")
         if not 0.0 < float(self.min_coverage) <= 1.0:
             raise ValueError(f"CutConfig.min_coverage={self.min_coverage}: must be in (0, 1]")
 
@@ -455,29 +473,30 @@ def entry_lobes(log_alpha: np.ndarray, log_rho: np.ndarray, res: int, subsamples
     subsamples^2 grid spanning it (as :func:`.fit.samples` models an entry): a lobe about as
     narrow as an entry, point-sampled at the centres, is sharper than its entries' averages
     (alpha 0.05 data then fit a lobe 15 % broader better than their own)."""
-    k = len(log_alpha)
-    got = _entry_lobes(kmeans._padk(log_alpha), kmeans._padk(log_rho), res, int(subsamples))
-    return np.asarray(got, np.float32)[:k]
+    k, step = len(log_alpha), kmeans.KMAX   # padded to KMAX lobes a call: one compiled shape
+    got = [np.asarray(_entry_lobes(kmeans._padk(log_alpha[a:a + step]), kmeans._padk(log_rho[a:a + step]),
+                                   res, int(subsamples)), np.float32)[:min(step, k - a)] for a in range(0, k, step)]
+    return np.concatenate(got) if got else np.zeros((0, res * res), np.float32)
 
 
-def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_entry: float
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Which of K Ward lobes alpha (K,) explains each buffer (U, E, NCH) best, each lobe with
-    its own free diffuse level and scale (weighted least squares, scale >= 0).
+def lobe_chi(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_entry: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """How much worse each of K Ward lobes alpha (K,) explains each buffer (U, E, NCH) than
+    the best of them, each lobe with its own free diffuse level and scale (weighted least
+    squares, scale >= 0): chi (U, K), in units of the best fit's residual variance per entry
+    (a chi-square difference; 0 for the best), and the samples per buffer n (U,).
 
-    Returns labels (U,) and confidence (U,): how much worse the second-best lobe fits, in
-    units of the best fit's residual variance per entry (a chi-square difference; 0 when
-    the samples cannot tell the lobes apart, inf with one lobe). The lobes are averaged over
-    each entry around its centre (``entry_lobes``), the same for every unit, so every sum is a
-    (U, E) x (E, K) product: 20x cheaper than around each entry's sample centroid, and the
-    units this labels see lobes' tails, where a lobe varies slowly across an entry.
+    The lobes are averaged over each entry around its centre (``entry_lobes``), the same for
+    every buffer, so every sum is a (U, E) x (E, K) product: 20x cheaper than around each
+    entry's sample centroid, and the buffers this labels see lobes' tails, where a lobe
+    varies slowly across an entry.
 
     Entries holding any clipped sample are left out: the average of the rest is low (the
     brightest samples are missing), and a closed form has no place for a bound. Left in (up to
     ``sat_tol``), they made lobes read broad: on the saved Fig. 7 session, units near their
     highlight of true alpha 0.12 took the 0.14 lobe 2.2x as often as their own.
     """
-    u, k = len(sums), len(alpha)
+    k = len(alpha)
     sums = np.asarray(sums, np.float64)
     res = int(round(sums.shape[1] ** 0.5))
     W = sums[..., hbsab.W]
@@ -498,9 +517,44 @@ def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_en
                      + 2 * d * rho * sf + rho * rho * sff, 0.0)
     n = (w > 0).sum(1)
     best = ssr.min(1)
-    chi = (ssr - best[:, None]) / np.maximum(best / np.maximum(n - 2, 1), 1e-30)[:, None]
-    conf = np.sort(chi, 1)[:, 1] if k > 1 else np.full(u, np.inf)
-    return ssr.argmin(1), np.where(n > 2, conf, 0.0)
+    return (ssr - best[:, None]) / np.maximum(best / np.maximum(n - 2, 1), 1e-30)[:, None], n
+
+
+BAND_STEPS = 5   # alphas per cluster in :func:`leaf_chi`'s band
+
+
+def leaf_chi(leaf_sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_entry: float, band: float = 0.0,
+             block: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`lobe_chi` (L, K), (L,) of every leaf (L, E, NCH), where cluster k's cost is its
+    best over BAND_STEPS alphas from alpha_k / (1 + band) to alpha_k (1 + band), spaced
+    evenly in log alpha: a leaf's samples then prefer a cluster only where its lobe differs
+    from the others' by more than a leaf's own reading of alpha may (a leaf alone reads a
+    narrow lobe broad). ``block`` leaves at a time: the float64 copy of 100,000 points'
+    leaves would be 180 MB at once."""
+    k = len(alpha)
+    steps = BAND_STEPS if band > 0 else 1
+    scale = np.exp(np.linspace(-1.0, 1.0, steps) * np.log1p(band))
+    grid = (np.asarray(alpha, np.float64)[None] * scale[:, None]).ravel()
+    chi, n = [], []
+    for a in range(0, len(leaf_sums), block):
+        c, m = lobe_chi(leaf_sums[a:a + block], grid, fit_cfg, w_entry)
+        c = c.reshape(len(c), steps, k).min(1)
+        chi.append(c - c.min(1, keepdims=True))
+        n.append(m)
+    return np.concatenate(chi), np.concatenate(n)
+
+
+def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_entry: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Which of K Ward lobes alpha (K,) explains each buffer (U, E, NCH) best (:func:`lobe_chi`).
+
+    Returns labels (U,) and confidence (U,): how much worse the second-best lobe fits, in
+    units of the best fit's residual variance per entry (0 when the samples cannot tell
+    the lobes apart, inf with one lobe).
+    """
+    chi, n = lobe_chi(sums, alpha, fit_cfg, w_entry)
+    conf = np.sort(chi, 1)[:, 1] if len(alpha) > 1 else np.full(len(chi), np.inf)
+    return chi.argmin(1), np.where(n > 2, conf, 0.0)
 
 
 def _where(tree: CutTree, nodes: np.ndarray) -> str:
@@ -555,15 +609,35 @@ def _previous_fits(tree: CutTree, prev: Clusters | None, nodes: np.ndarray) -> n
     return prev.cut_fit[np.clip(pos, 0, len(prev.cut) - 1)].astype(np.float32)
 
 
+def smooth_labels(tree: CutTree, leaf_sums: np.ndarray, leaf_label: np.ndarray, leaf_pool: np.ndarray,
+                  alpha: np.ndarray, ok: np.ndarray, cfg: CutConfig, fit_cfg: FitConfig) -> np.ndarray:
+    """The leaves' labels (L,) after :mod:`.potts` smoothing, from the cut's (L,), the
+    leaves' pool weights (L,) and the clusters' alphas and fit_ok (k,). The fits stay as
+    they are: pooled leaves keep their labels, and so do the members of a cluster that is
+    unfitted or pools no leaf (its fit fell back to all its members, :func:`pool_weights`);
+    no leaf joins one."""
+    k = len(alpha)
+    pooled = np.zeros(k, bool)
+    pooled[np.unique(leaf_label[leaf_pool > 0])] = True
+    allowed = np.asarray(ok, bool) & pooled
+    fixed = (leaf_pool > 0) | ~allowed[leaf_label]
+    chi, n = leaf_chi(leaf_sums, np.maximum(alpha, ALPHA_MIN), fit_cfg, cfg.w_entry, cfg.smooth_band)
+    D = potts.costs(chi, n, leaf_label, fixed, allowed, cfg.smooth_keep, cfg.smooth_min_chi)
+    edges = potts.leaf_edges(tree.centre[tree.node_of_leaf], cfg.smooth_neighbours)
+    return potts.solve(D, edges, cfg.smooth).astype(np.int32)
+
+
 def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig = CutConfig(),
-            fit_cfg: FitConfig = FitConfig(), prev: Clusters | None = None, restart: bool = False) -> Clusters:
+            fit_cfg: FitConfig = FitConfig(), prev: Clusters | None = None, restart: bool = False,
+            last: bool = False) -> Clusters:
     """Cut, cluster and fit from the leaves' buffers (L, E, NCH).
 
     Warm-starts k-means from ``prev``'s centres when it has the same k, and the quick fits
     of the nodes that were in its cut from theirs (unless ``restart``: then every fit starts
     cold, so the result depends on the buffers alone, and the clusters' alphas are the
     shared fits of ``cfg.alpha_fit``), and keeps its label colours where the clusters
-    overlap.
+    overlap. ``last`` (the stage's last refresh, which also restarts) smooths the labels
+    (``cfg.smooth``: about 0.5 s for 2,000 leaves, too slow for a live refresh).
     """
     messages: list[str] = []
     res = int(round(leaf_sums.shape[1] ** 0.5))
@@ -688,6 +762,8 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
         alpha, alpha_sigma = shared_alphas(alpha, alpha_sigma, ok,
                                            lambda j: cut_sums[np.flatnonzero(node_w[:, j] > 0)],
                                            cfg.shared_min_alpha, fit_cfg)
+    if last and cfg.smooth > 0 and n_rel > 0 and k > 1:
+        leaf_label = smooth_labels(tree, leaf_sums, leaf_label, leaf_pool, alpha, ok, cfg, fit_cfg)
     cut_label = leaf_label[tree.leaf_lo[cut]]
     for j in np.flatnonzero(at_cap):
         nodes = cut[cut_label == j]

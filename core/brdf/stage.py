@@ -128,7 +128,8 @@ def _options(ctx: StageContext) -> _Options:
     hbsab.HbsabConfig(res=res, min_cos=float(o("min_cos", 0.15)))  # validates
     cut = brdf_cut.CutConfig(min_leaf=int(o("min_leaf", 32)), w_entry=float(o("w_entry", 2.0)),
                              min_weight=float(o("min_weight", 200.0)),
-                             min_coverage=float(o("min_coverage", 0.5)), seed=int(ctx.settings.seed))
+                             min_coverage=float(o("min_coverage", 0.5)),
+                             smooth=float(o("smooth", brdf_cut.CutConfig.smooth)), seed=int(ctx.settings.seed))
     return _Options(res, cut.min_leaf, bool(o("bistatic", True)), str(o("diffuse", "fit")),
                     float(o("w_min", 2.0)), float(o("min_cos", 0.15)), max(1, int(o("refresh_every", 10))),
                     max(0.0, float(o("refresh_s", 1.0))), max(1, int(o("checkpoint_every", 30))), cut)
@@ -194,9 +195,9 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
     warned: set[str] = set()
     next_frame = start
 
-    def snapshot(restart: bool) -> brdf_cut.Clusters:
+    def snapshot(restart: bool, last: bool = False) -> brdf_cut.Clusters:
         return brdf_cut.refresh(tree, np.asarray(leaf_sums), ctx.settings.n_clusters, opt.cut, fit_cfg,
-                                prev=clusters, restart=restart)
+                                prev=clusters, restart=restart, last=last)
 
     def checkpoint() -> None:
         # A copy: a numpy view of the jax buffer, donated by the next fuse_frame, made the
@@ -260,7 +261,7 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
         ctx.warn(msg)
         yield Progress(STAGE, 1.0, msg, warnings=[msg])
         return None
-    clusters = snapshot(restart=True)
+    clusters = snapshot(restart=True, last=True)
     messages = list(clusters.messages) + unfitted_messages(clusters.ok, clusters.n_samples, clusters.messages)
     for msg in messages:
         ctx.warn(msg)
