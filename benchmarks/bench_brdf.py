@@ -107,6 +107,9 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
     t0 = time.perf_counter()
     brdf_cut.refresh(tree, leaf_sums, 4, cfg, fc, restart=True)
     fresh = (time.perf_counter() - t0) * 1e3
+    t0 = time.perf_counter()
+    brdf_cut.refresh(tree, leaf_sums, 4, cfg, fc, restart=True, last=True)   # the stage's last, with smoothing
+    last = (time.perf_counter() - t0) * 1e3
     one = jnp.asarray(leaf_sums[int(np.argmax(leaf_sums[..., 0].sum(1)))])
     fit_one, fit_leaves = [], []
     for i in range(n_fit + 1):   # the first call compiles
@@ -127,7 +130,7 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
     return {"n_points": n_points, "n_frames": n_frames, "res": res, "channels": C, "n_leaves": tree.n_leaves,
             "n_nodes": tree.n_nodes, "min_leaf": cfg.min_leaf, "restarts": cfg.restarts, "tree_s": t_tree,
             "seen": seen_n, "fuse_ms": fuse_ms[3:], "host_ms": host_ms[3:], "reg_ms": reg, "refresh_ms": ref[2:], "refresh_cpu_ms": ref_cpu[2:],
-            "fresh_ms": fresh, "cut": len(prev.cut), "reliable": int(prev.cut_reliable.sum()),
+            "fresh_ms": fresh, "last_ms": last, "cut": len(prev.cut), "reliable": int(prev.cut_reliable.sum()),
             "fit_one_ms": fit_one, "fit_leaves_ms": fit_leaves, "mem_mb": mem}
 
 
@@ -145,7 +148,8 @@ def live(n_points: int = 100_000, n_frames: int = 40, res: int = 32) -> None:
     print(f" cluster refresh, warm-started, every {REFRESH_EVERY} frames while fusing (after compile): "
           f"median {med(r['refresh_ms']):.1f} ms "
           f"({med(r['refresh_cpu_ms']):.1f} ms CPU); "
-          f"fresh k-means++ with {r['restarts']} restarts {r['fresh_ms']:.1f} ms; cut {r['cut']} nodes, "
+          f"fresh k-means++ with {r['restarts']} restarts {r['fresh_ms']:.1f} ms, the stage's last (label "
+          f"smoothing) {r['last_ms']:.0f} ms; cut {r['cut']} nodes, "
           f"{r['reliable']} reliable [target <= 100 ms]")
     print(f" Ward fit: one buffer {med(r['fit_one_ms']):.2f} ms, 256 buffers batched "
           f"{med(r['fit_leaves_ms']):.1f} ms")
@@ -165,7 +169,7 @@ def collect(quick: bool) -> list:
     return [M("brdf: IR fusion per frame", r["fuse_ms"], target="<= 10", extra={"host_ms": float(np.median(r["host_ms"]))}),
             M("brdf: IR host gather + padding per frame", r["host_ms"]),
             M("brdf: cluster refresh (warm-started)", r["refresh_ms"], target="<= 100",
-              extra={"fresh_ms": r["fresh_ms"], "cut_nodes": r["cut"],
+              extra={"fresh_ms": r["fresh_ms"], "last_ms": r["last_ms"], "cut_nodes": r["cut"],
                      "cpu_ms": float(np.median(r["refresh_cpu_ms"]))}),
             M("brdf: Ward fit, one buffer", r["fit_one_ms"]),
             M("brdf: Ward fit, 256 buffers batched", r["fit_leaves_ms"]),
