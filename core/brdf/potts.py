@@ -9,9 +9,10 @@ x_l that minimises
 
 where G joins each leaf to its ``neighbours`` nearest leaves (by centre) and D_l (L, K) is
 
-- the leaf's chi-square cost of each cluster's lobe (:func:`lobe_chi`), where the best and
-  second-best lobes differ by at least ``min_chi`` (less is noise, and a small misfit
-  summed over a large region that never saw its highlight would outweigh every boundary);
+- the leaf's chi-square cost of each cluster's lobe (:func:`.brdf_cut.leaf_chi`), where the
+  best and second-best lobes differ by at least ``min_chi`` (less is noise, and a small
+  misfit summed over a large region that never saw its highlight would outweigh every
+  boundary);
 - plus ``keep`` where the label differs from the cut's own;
 - and a hard constraint for ``fixed`` leaves (the ones whose buffers a cluster's fit
   pools: moving them would change the alphas) and for labels a leaf may not take.
