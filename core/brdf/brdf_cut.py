@@ -637,7 +637,7 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
     cold, so the result depends on the buffers alone, and the clusters' alphas are the
     shared fits of ``cfg.alpha_fit``), and keeps its label colours where the clusters
     overlap. ``last`` (the stage's last refresh, which also restarts) smooths the labels
-    (``cfg.smooth``: about 0.5 s for 2,000 leaves, too slow for a live refresh).
+    (``cfg.smooth``: 0.5-1.3 s for 2,048 leaves on 2 cores, too slow for a live refresh).
     """
     messages: list[str] = []
     res = int(round(leaf_sums.shape[1] ** 0.5))
