@@ -27,6 +27,7 @@ import numpy as np
 
 from . import hbsab, kmeans, potts
 from .fit import ALPHA_MIN, FitConfig, cluster_ok, diffuse_level, fit_batch, fit_many, fit_many_from, fit_shared_alpha
+from .nearest import nearest
 from .ward import ward_retro
 
 
@@ -564,19 +565,6 @@ def _where(tree: CutTree, nodes: np.ndarray) -> str:
     return (f"around ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}) m, facing ({n[0]:+.2f}, {n[1]:+.2f}, {n[2]:+.2f})")
 
 
-def _squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """|a_i - b_j|^2 (n, m) for points a (n, 3), b (m, 3), coordinate by coordinate in place:
-    the (n, m, 3) temporary and its sum over a 3-long axis cost 5x more (same values)."""
-    out = np.subtract.outer(a[:, 0], b[:, 0])
-    out *= out
-    tmp = np.empty_like(out)
-    for j in (1, 2):
-        np.subtract.outer(a[:, j], b[:, j], out=tmp)
-        tmp *= tmp
-        out += tmp
-    return out
-
-
 def _match(prev: np.ndarray, new: np.ndarray, k: int, weight: np.ndarray) -> np.ndarray:
     """A permutation perm (k,) of new labels that best overlaps the previous ones (greedy)."""
     kp = int(prev.max()) + 1 if len(prev) else 0
@@ -723,15 +711,12 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
             lc = tree.centre[tree.node_of_leaf]
             src = np.flatnonzero(leaf_known)
             dst = np.flatnonzero(lost)
-            for s0 in range(0, len(dst), 4096):
-                d = dst[s0:s0 + 4096]
-                dist2 = _squared_distances(lc[d], lc[src])
-                kn = min(cfg.vote, len(src))
-                near = np.argpartition(dist2, kn - 1, 1)[:, :kn]
-                votes = np.zeros((len(d), k))
-                np.add.at(votes, (np.repeat(np.arange(len(d)), kn), leaf_label[src[near]].ravel()),
-                          1.0 / (np.sqrt(np.take_along_axis(dist2, near, 1)).ravel() + 1e-4))
-                leaf_label[d] = votes.argmax(1)
+            kn = min(cfg.vote, len(src))
+            near, dist2 = nearest(lc[dst], lc[src], kn)
+            votes = np.zeros((len(dst), k))
+            np.add.at(votes, (np.repeat(np.arange(len(dst)), kn), leaf_label[src[near]].ravel()),
+                      1.0 / (np.sqrt(dist2).ravel() + 1e-4))
+            leaf_label[dst] = votes.argmax(1)
     leaf_diffuse = np.repeat(diffuse, span).astype(np.float32) if cfg.pool_diffuse else None
     if prev is not None and n_rel > 0:
         perm = _match(prev.leaf_label, leaf_label, k, np.diff(tree.leaf_start).astype(np.float64))

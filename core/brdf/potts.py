@@ -24,24 +24,20 @@ from __future__ import annotations
 
 import numpy as np
 
+from .nearest import nearest
+
 PINNED = 1e6   # the cost of a forbidden label: larger than any sum of chi and edges it competes with
 
 
 def leaf_edges(centres: np.ndarray, neighbours: int, block: int = 1024) -> np.ndarray:
     """Undirected edges (P, 2) int64 (i < j) joining each of the L points ``centres`` (L, 3)
-    to its ``neighbours`` nearest others. Distances are taken
-    ``block`` rows at a time, so memory stays O(block * L)."""
+    to its ``neighbours`` nearest others (:func:`.nearest.nearest`, ``block`` rows at a time)."""
     c = np.asarray(centres, np.float64)
     n = len(c)
     k = min(int(neighbours), n - 1)
     if k < 1:
         return np.zeros((0, 2), np.int64)
-    sq = (c * c).sum(1)
-    near = np.empty((n, k), np.int64)
-    for a in range(0, n, block):
-        d2 = sq[a:a + block, None] - 2.0 * c[a:a + block] @ c.T + sq[None]
-        d2[np.arange(len(d2)), np.arange(a, a + len(d2))] = np.inf
-        near[a:a + block] = np.argpartition(d2, k - 1, 1)[:, :k]
+    near, _ = nearest(c, c, k, block, skip_self=True)
     pairs = np.sort(np.stack([np.repeat(np.arange(n), k), near.ravel()], 1), 1)
     return np.unique(pairs, axis=0)
 
