@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from appfusion.core.geometry.registration import project_visible
+from appfusion.core.geometry.registration import nearest_pixel, project_visible
 
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
 SHAPE = (480, 640)
@@ -38,6 +38,12 @@ def test_pixels_of_a_plane_facing_the_camera():
     np.testing.assert_array_equal(pix[:, 0], exp_col)
     np.testing.assert_array_equal(pix[:, 1], exp_row)
     assert pix[np.argmin(np.abs(P[:, 0]) + np.abs(P[:, 1])), 0] in (319, 320)
+    # subpixel: where each point projects, whose nearest pixel is the one above
+    idx_s, uv = project_visible(P, N, looking_down(0.5), K, SHAPE, subpixel=True)
+    assert np.array_equal(idx_s, idx) and uv.dtype == np.float32
+    np.testing.assert_allclose(uv[:, 0], 319.5 + 1000 * P[:, 0], atol=1e-3)
+    np.testing.assert_allclose(uv[:, 1], 239.5 - 1000 * P[:, 1], atol=1e-3)
+    np.testing.assert_array_equal(nearest_pixel(uv), pix)
 
 
 def test_back_facing_and_grazing_points_are_rejected():

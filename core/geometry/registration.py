@@ -18,12 +18,17 @@ import numpy as np
 
 
 def _project(x: np.ndarray, y: np.ndarray, z: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera coordinates (M,) each, z > 0 -> nearest pixel (col, row) as int64 each, (M,)."""
+    """Camera coordinates (M,) each, z > 0 -> subpixel (u, v), (M,) each."""
     iz = 1.0 / z
-    u = (K[0, 0] * x + K[0, 1] * y) * iz + K[0, 2]
-    v = K[1, 1] * y * iz + K[1, 2]
-    # Pixel centres sit at integer coordinates (K's origin is the top-left pixel's centre).
-    return np.floor(u + 0.5).astype(np.int64), np.floor(v + 0.5).astype(np.int64)
+    return (K[0, 0] * x + K[0, 1] * y) * iz + K[0, 2], K[1, 1] * y * iz + K[1, 2]
+
+
+def nearest_pixel(u: np.ndarray) -> np.ndarray:
+    """Subpixel coordinates (...) -> the nearest pixel's, int64 (...).
+
+    Pixel centres sit at integer coordinates (K's origin is the top-left pixel's centre).
+    """
+    return np.floor(u + 0.5).astype(np.int64)
 
 
 def _zbuffer_min(flat: np.ndarray, z: np.ndarray, shape: tuple[int, int], splat_px: int) -> np.ndarray:
@@ -48,7 +53,7 @@ def project_visible(points_board: np.ndarray, normals_board: np.ndarray, T_board
                     K: np.ndarray, shape: tuple[int, int], depth_m: np.ndarray | None = None,
                     K_depth: np.ndarray | None = None, T_cam_depth: np.ndarray | None = None,
                     depth_tol_m: float = 0.01, min_cos: float = 0.0,
-                    splat_px: int = 3) -> tuple[np.ndarray, np.ndarray]:
+                    splat_px: int = 3, subpixel: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Which sample points the camera sees, and at which pixel of its image.
 
     points_board, normals_board: (N, 3) in the board frame (normals unit).
@@ -64,9 +69,11 @@ def project_visible(points_board: np.ndarray, normals_board: np.ndarray, T_board
     min_cos: points whose normal makes cos <= min_cos with the direction to the camera
         are rejected as back-facing (or too grazing).
     splat_px: z-buffer hole-closing window in pixels (only without ``depth_m``).
+    subpixel: return where each point projects, not the pixel it lands on.
 
     Returns idx (M,) int64 ascending indices of the seen points and pix (M, 2) int32
-    their pixel (col, row) in the image.
+    their pixel (col, row) in the image, or with ``subpixel`` (M, 2) float32 their
+    projection (col, row), whose :func:`nearest_pixel` is that pixel.
     """
     P = np.asarray(points_board, np.float32)
     Nrm = np.asarray(normals_board, np.float32)
@@ -92,10 +99,13 @@ def project_visible(points_board: np.ndarray, normals_board: np.ndarray, T_board
     facing = ndotp > 0 if min_cos == 0 else ndotp > min_cos * np.sqrt((pc * pc).sum(0))
     keep = np.flatnonzero((pc[2] > 1e-6) & facing)
     pk = pc.take(keep, axis=1)
-    col, row = _project(pk[0], pk[1], pk[2], K)
+    u, v = _project(pk[0], pk[1], pk[2], K)
+    col, row = nearest_pixel(u), nearest_pixel(v)
     inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
     sel = np.flatnonzero(inside)
     keep, col, row, pk = keep[sel], col[sel], row[sel], pk.take(sel, axis=1)
+    if subpixel:
+        u, v = u[sel], v[sel]
     zk = pk[2]
 
     if depth_m is not None:
@@ -107,7 +117,7 @@ def project_visible(points_board: np.ndarray, normals_board: np.ndarray, T_board
             pk = Tcd[:3, :3].T @ (pk - Tcd[:3, 3:4])
         zd = pk[2]
         ok = zd > 1e-6
-        cd, rd = _project(pk[0], pk[1], np.where(ok, zd, 1.0), Kd)
+        cd, rd = (nearest_pixel(c) for c in _project(pk[0], pk[1], np.where(ok, zd, 1.0), Kd))
         hd, wd = D.shape
         ok &= (cd >= 0) & (cd < wd) & (rd >= 0) & (rd < hd)
         meas = np.zeros(len(keep), np.float32)
@@ -118,5 +128,5 @@ def project_visible(points_board: np.ndarray, normals_board: np.ndarray, T_board
         zb = _zbuffer_min(flat, zk, (h, w), int(splat_px))
         ok = zk <= zb.reshape(-1)[flat] + depth_tol_m
 
-    pix = np.stack([col[ok], row[ok]], 1).astype(np.int32)
+    pix = np.stack([u[ok], v[ok]], 1) if subpixel else np.stack([col[ok], row[ok]], 1).astype(np.int32)
     return keep[ok].astype(np.int64), pix
