@@ -53,6 +53,28 @@ def test_mosaic_then_demosaic_keeps_sampled_channels():
     assert np.array_equal(back[1::2, 0::2, 2][inner], img[1::2, 0::2, 2][inner])  # B sites keep B
 
 
+def test_photosite_means_known_answers():
+    m = np.arange(48, dtype=np.uint8).reshape(6, 8)          # GRBG: R at (even row, odd col), B at (odd, even)
+    uv = np.array([[0.4, 0.3], [3.2, 2.9], [7.4, 5.4], [-3.0, -3.0], [2.0, 1.0]])   # (col, row)
+    near = decode.photosite_means(m, uv, (0, 1, 2), 0.0)
+    # (row, col): R (0, 1), (2, 3), (6, 7) mirrored to (4, 7), the corner's; G on either lattice
+    # (0, 0), (3, 3), (5, 7); B (1, 0), (3, 4), (5, 8) mirrored to (5, 6)
+    np.testing.assert_array_equal(near[:4], [[1, 0, 8], [19, 27, 28], [39, 47, 46], [1, 0, 8]])
+    # (2, 1) is the centre of the R cell (rows 0 and 2, columns 1 and 3): the mean of its corners
+    assert decode.photosite_means(m, uv[4:], (0,), 0.5)[0, 0] == pytest.approx((1 + 3 + 17 + 19) / 4, rel=1e-6)
+    # from (3.2, 2.9), G's candidates are the corners of its cell on both lattices, (col, row):
+    sites = np.array([(2, 2), (4, 2), (2, 4), (4, 4), (3, 1), (5, 1), (3, 3), (5, 3)], float)
+    w = np.exp(-((sites - uv[1]) ** 2).sum(1) / (2 * 0.5 ** 2))
+    expect = (w * (sites[:, 1] * 8 + sites[:, 0])).sum() / w.sum()
+    assert decode.photosite_means(m, uv[1:2], (1,), 0.5)[0, 0] == pytest.approx(expect, rel=1e-5)
+    lut = np.linspace(0, 1, 256, dtype=np.float32) ** 2
+    np.testing.assert_allclose(decode.photosite_means(m, uv, (2,), 0.0, lut)[:, 0], lut[near[:, 2].astype(int)])
+    with pytest.raises(ValueError, match="even size"):
+        decode.photosite_means(m[:5], uv, (0,), 0.0)
+    with pytest.raises(ValueError, match="sigma_px=0.1"):
+        decode.photosite_means(m, uv, (0,), 0.1)
+
+
 def test_depth_conversion_known_values():
     raw = np.array([[600, 800, 2047]], np.uint16)
     m = depth_to_metres(raw, DEPTH_META)

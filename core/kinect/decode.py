@@ -96,3 +96,67 @@ def mosaic_grbg(rgb: np.ndarray) -> np.ndarray:
     for r, c, k in GRBG:
         out[r::2, c::2] = rgb[r::2, c::2, k]
     return out
+
+
+
+def photosite_means(mosaic: np.ndarray, uv: np.ndarray, channels: tuple[int, ...], sigma_px: float,
+                    lut: np.ndarray | None = None) -> np.ndarray:
+    """Each of ``channels`` (0 R, 1 G, 2 B) from the photosites of a GRBG mosaic (H, W, both even)
+    around each subpixel position uv (M, 2) (col, row; pixel centres at integers): their mean
+    with Gaussian weights of ``sigma_px`` (at least 0.2) on the distance, or at 0 the nearest
+    one. The codes go through ``lut`` (256,) first when given. Returns (M, len(channels)) float32.
+
+    The candidates are the four corners of the channel's lattice cell (2 px) that holds the
+    position, for G on both of its lattices. A site beyond them is at least 2 px away on one
+    axis: at sigma_px 0.7 it weighs at most 1.7 % of the nearest (a 3 x 3 neighbourhood read
+    the saved sessions' rho_d the same to 1e-4). The mosaic is mirrored at its border, which
+    keeps the pattern, and positions outside it read its border.
+
+    A registered sample read this way is that channel's own measurement. For R or B, the
+    bilinear demosaic read at the nearest pixel averages photosites up to 1.9 px from the
+    position: per axis a blur of 0.58 px^2 and a noise variance of 0.56 of one photosite's.
+    The nearest photosite gives 0.33 and 1.0, sigma_px 0.5 0.39 and 0.77, 0.7 0.53 and 0.57
+    (each averaged over where the position falls in the lattice).
+    """
+    h, w = mosaic.shape
+    if h % 2 or w % 2:
+        raise ValueError(f"photosite_means: a GRBG mosaic has an even size, got {w}x{h}")
+    if 0 < sigma_px < 0.2:
+        # the nearest site's weight would underflow float32
+        raise ValueError(f"photosite_means: sigma_px={sigma_px} must be 0 (the nearest) or at least 0.2")
+    pad = 2                                  # a cell's corner may lie 1 px out, on the lattice of 2 px
+    padded = np.pad(mosaic, pad, mode="reflect")
+    # one look-up per pixel, not one per candidate (up to 8 per point)
+    flat = (lut[padded] if lut is not None else padded).astype(np.float32).reshape(-1)
+    wp = w + 2 * pad
+    u = np.clip(uv[:, 0], 0, w - 1).astype(np.float32)
+    v = np.clip(uv[:, 1], 0, h - 1).astype(np.float32)
+    k2 = np.float32(-0.5 / sigma_px ** 2) if sigma_px > 0 else None
+    out = np.empty((len(u), len(channels)), np.float32)
+    for j, channel in enumerate(channels):
+        num = np.zeros(len(u), np.float32)
+        den = np.zeros(len(u), np.float32)
+        best = np.full(len(u), np.inf, np.float32)
+        for r, c, k in GRBG:
+            if k != channel:
+                continue
+            col = 2 * np.floor((u - c) / 2) + c              # the cell's top-left corner on this lattice
+            row = 2 * np.floor((v - r) / 2) + r
+            at = (row.astype(np.int64) + pad) * wp + col.astype(np.int64) + pad
+            dc, dr = u - col, v - row                        # in [0, 2)
+            if k2 is None:
+                near_c, near_r = dc > 1, dr > 1              # the nearer corner on each axis
+                d2 = np.where(near_c, 2 - dc, dc) ** 2 + np.where(near_r, 2 - dr, dr) ** 2
+                closer = d2 < best
+                best = np.where(closer, d2, best)
+                num = np.where(closer, flat[at + 2 * near_c + 2 * wp * near_r], num)
+                den[:] = 1.0
+                continue
+            # Separable: corner (row + 2 i, col + 2 j) weighs wr_i wc_j. One vector per corner
+            # (numpy sums a short last axis ten times slower than it adds rows).
+            wc0, wc1 = np.exp(k2 * dc ** 2), np.exp(k2 * (2 - dc) ** 2)
+            wr0, wr1 = np.exp(k2 * dr ** 2), np.exp(k2 * (2 - dr) ** 2)
+            num += wr0 * (wc0 * flat[at] + wc1 * flat[at + 2]) + wr1 * (wc0 * flat[at + 2 * wp] + wc1 * flat[at + 2 * wp + 2])
+            den += (wr0 + wr1) * (wc0 + wc1)
+        out[:, j] = num / den
+    return out
