@@ -4,22 +4,35 @@ import types
 import numpy as np
 import pytest
 
-from appfusion.core.appearance.stage import (AlbedoResult, even_rates, fill_level, per_cluster_draw, rho_s_draw,
+from appfusion.core.appearance.stage import (AlbedoResult, _Frames, even_rates, fill_level, per_cluster_draw, rho_s_draw,
                                              run_albedo, uncertain_messages)
 from appfusion.core.frames import Frame
+from appfusion.core.kinect.decode import demosaic_grbg, photosite_means
 from appfusion.core.recording.writer import default_meta
 from appfusion.core.session import Settings, StageContext
 
 N_SHOTS = 6
 
 
+STRIPE_M = 0.0035     # the width of the striped scene's red stripes, about 3 px at 0.6 m
+
+
+def red_stripes(x_board: np.ndarray) -> np.ndarray:
+    """The striped scene's red code at board x (...): 102 +- 40 in stripes along y."""
+    return np.where(np.floor(x_board / STRIPE_M) % 2 == 0, 142, 62)
+
+
 class FlatScene:
     """A camera 0.6 m above the board looking down; every RGB pixel reads 0.4 (the markers
     too), so calibrated L = 1 and, under a uniform environment of radiance 2, rho_d = 0.5.
-    A 40 x 40 pixel block is saturated."""
+    A 40 x 40 pixel block is saturated.
 
-    def __init__(self):
-        self.meta = default_meta(depth_encoding="depth-mm", rgb_encoding="rgb",
+    ``striped``: the frames are GRBG mosaics instead, unsaturated, and the board within 7 cm of
+    the centre has red stripes (:func:`red_stripes`): rho_d's red there is 0.5 x code / 102."""
+
+    def __init__(self, striped: bool = False):
+        self.striped = striped
+        self.meta = default_meta(depth_encoding="depth-mm", rgb_encoding="bayer-grbg" if striped else "rgb",
                                  phases=[{"name": "geometry"}, {"name": "albedo"}])
         self.poses = {}
         for k in range(N_SHOTS):
@@ -36,19 +49,26 @@ class FlatScene:
                     continue
                 if s == "depth":
                     data = np.full((480, 640), 600, np.uint16)
+                elif self.striped:
+                    data = np.full((480, 640), 102, np.uint8)
+                    # the board under each pixel centre: 0.6 m (col - cx) / f + the RGB camera's x
+                    T_board_rgb = self.poses[2 * k] @ np.asarray(self.meta["rgb"]["T_depth_rgb"])
+                    x = (np.arange(640) - 319.5) * 0.6 / 525.0 + T_board_rgb[0, 3]
+                    red = np.where(np.abs(x) < 0.07, red_stripes(x), 102).astype(np.uint8)
+                    data[0::2, 1::2] = red[1::2]                  # GRBG: R at even rows, odd columns
                 else:
                     data = np.full((480, 640, 3), 102, np.uint8)
                     data[200:240, 300:340] = 255
                 yield Frame(i, k / 30.0, "albedo", s, data)
 
 
-def _ctx(integrator="fast", checkpoint=None, checkpoint_every=2, **albedo_options):
+def _ctx(integrator="fast", checkpoint=None, checkpoint_every=2, striped=False, **albedo_options):
     g = np.linspace(-0.05, 0.05, 20)
     x, y = np.meshgrid(g, g)
     pts = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1).astype(np.float32)
     pts = np.concatenate([pts, [[0.0, 0.0, -0.3]]]).astype(np.float32)  # hidden below the board
     nrm = np.tile(np.float32([0, 0, 1]), (len(pts), 1))
-    src = FlatScene()
+    src = FlatScene(striped)
     geo = types.SimpleNamespace(points_board=pts, normals_board=nrm, frame_ids=np.array(sorted(src.poses)),
                                 T_board_depth=np.stack([src.poses[i] for i in sorted(src.poses)]))
     k = int(albedo_options.pop("clusters", 1))
@@ -87,6 +107,45 @@ def test_flat_scene_known_albedo(integrator):
     assert np.all(res.rho_s < 0.05) and res.rho_s_count[0] > 0
     assert res.rho_s_sigma.shape == (1, 3) and np.all(np.isfinite(res.rho_s_sigma)) and np.all(res.rho_s_sigma >= 0)
     assert any("never seen" in w for w in ctx.warnings)
+
+
+def test_samples_read_each_channel_from_its_photosites():
+    ctx = _ctx(striped=True)
+    src, geo = ctx.source, ctx.results["geometry"]
+    depth_fr, rgb_fr = list(src.frames("albedo", ("depth", "rgb")))[2:4]
+    T_board_rgb = src.poses[depth_fr.i] @ np.asarray(src.meta["rgb"]["T_depth_rgb"])
+    rgb8 = demosaic_grbg(rgb_fr.data)
+    for photosites, sigma_px in (("rb", 0.0), ("", 0.7), ("rgb", 0.7)):
+        idx, L, _, counts = _Frames(ctx, geo, 0.3, photosites, sigma_px).samples(depth_fr, rgb_fr)
+        assert len(idx) == len(geo.points_board) - 1 and counts == {"no_reference": 0, "saturated": 0}
+        # looking straight down from 0.6 m: col = cx + f (x - x_cam) / 0.6, row = cy - f (y - y_cam) / 0.6
+        p = geo.points_board[idx]
+        uv = np.stack([319.5 + 525.0 * (p[:, 0] - T_board_rgb[0, 3]) / 0.6,
+                       239.5 - 525.0 * (p[:, 1] - T_board_rgb[1, 3]) / 0.6], 1)
+        col, row = np.floor(uv + 0.5).astype(int).T
+        for ch in range(3):
+            code = photosite_means(rgb_fr.data, uv, (ch,), sigma_px)[:, 0] if "rgb"[ch] in photosites else rgb8[row, col, ch]
+            np.testing.assert_allclose(L[:, ch], code / 102.0, rtol=1e-4)   # the markers read 102
+    with pytest.raises(ValueError, match="photosite_sigma_px=-1"):
+        _Frames(ctx, geo, 0.3, "rgb", -1.0)
+
+
+def test_red_is_read_from_its_photosites():
+    # The demosaic's red between two red photosites is their mean, which blurs stripes 3 px
+    # wide; the photosites' own weights fall off within a pixel of the point. rho_d is the median
+    # of pass 1 (no rho_s: the stripes' change from frame to frame is no highlight).
+    res = {}
+    for photosites in ("rgb", ""):
+        r, _ = _run(run_albedo(_ctx(striped=True, photosites=photosites, refine=0, percentile=0.5)))
+        res[photosites] = r
+    pts = _ctx().results["geometry"].points_board[:-1]
+    truth = 0.5 * red_stripes(pts[:, 0]) / 102.0
+    err = {k: np.sqrt(np.mean((r.rho_d[:-1, 0] - truth) ** 2)) for k, r in res.items()}
+    assert err["rgb"] < 0.5 * err[""]       # 0.026 against 0.073
+    # green and blue are uniform: 0.5 either way
+    assert np.allclose(res["rgb"].rho_d[:-1, 1:], 0.5, rtol=0.03) and np.allclose(res[""].rho_d[:-1, 1:], 0.5, rtol=0.03)
+    with pytest.raises(ValueError, match="photosites='rx'"):
+        _run(run_albedo(_ctx(photosites="rx")))
 
 
 def test_uncertain_rho_s_is_named_with_its_error():

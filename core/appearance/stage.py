@@ -45,9 +45,21 @@ explains them clearly better than the others (:mod:`.rgb_labels`; at most
 ``rgb_label_samples`` points a frame, default RGB_LABEL_SAMPLES, each with S for every
 cluster). The result's ``labels`` are then those, and the asset uses them.
 
+A sample's R, G and B are read from the raw GRBG mosaic, not from the demosaiced image: each
+is the mean of that colour's photosites around where the point projects, with Gaussian weights
+of ``photosite_sigma_px`` (default 0.7 px; 0 takes the nearest photosite) on their distance
+(option ``photosites``, default "rgb", names the channels read so; "" reads the demosaiced
+image's nearest pixel, the default until session 14). The bilinear demosaic read at the nearest
+pixel averages a colour's photosites up to 1.9 px from the point, with weights set by which pixel
+of the pattern is nearest, and rounds the result to 8 bits. The Gaussian weights have about
+its noise and a 10 % smaller second moment (:func:`~appfusion.core.kinect.decode.photosite_means`),
+and measured better on every preset: three-materials' worst channel 0.0296 / 0.0315 / 0.0310 ->
+0.0273 / 0.0286 / 0.0288 at seeds 0 / 1 / 2 (docs/appearance.md, "Photosites"). Frames that
+come demosaiced (RGB, not a mosaic) are read as they are.
+
 Options (``Settings.options["albedo"]``): rho_s_samples, rho_s_fit, refine, percentile (default
-0.1, the paper's), refine_trim, robust_k, min_cos (grazing samples rejected, default 0.3), rgb_labels,
-rgb_label_samples, checkpoint_every (frames, default 20).
+0.1, the paper's), refine_trim, robust_k, min_cos (grazing samples rejected, default 0.3),
+photosites, photosite_sigma_px, rgb_labels, rgb_label_samples, checkpoint_every (frames, default 20).
 """
 from __future__ import annotations
 
@@ -59,8 +71,8 @@ import numpy as np
 
 from ..calib.depth import depth_to_metres, intrinsics
 from ..frames import paired_with_depth
-from ..geometry.registration import project_visible
-from ..kinect.decode import demosaic_grbg
+from ..geometry.registration import nearest_pixel, project_visible
+from ..kinect.decode import demosaic_grbg, photosite_means
 from ..lighting.white_calib import SATURATED, reference_white
 from ..session import Progress, StageContext
 from ..shading.integrator import make_integrator
@@ -70,6 +82,10 @@ from .rho_s import ESTIMATORS, MIN_WITHIN_POINTS, RHO_S_MAX, RhoSSums, biweight,
 
 STAGE = "albedo"
 RHO_S_SAMPLES = 1024
+# The channels a sample reads from the raw mosaic's nearest photosite of their colour.
+PHOTOSITES = "rgb"
+# ... averaged around the projection with Gaussian weights of this width (0: the nearest one).
+PHOTOSITE_SIGMA_PX = 0.7
 # A cluster's rho_s is reported uncertain above this relative standard error. On the saved
 # sessions (three presets x 3 seeds) it flags the regions the sweep never shows a highlight:
 # fig7's down-facing band at every seed (12-24 %, rho_s 30-65 % off) and spot's hooves at seed 2
@@ -131,7 +147,11 @@ def _rgb8(fr) -> np.ndarray:
 class _Frames:
     """Everything needed to turn one frame pair into registered samples."""
 
-    def __init__(self, ctx: StageContext, geo, min_cos: float):
+    def __init__(self, ctx: StageContext, geo, min_cos: float, photosites: str = PHOTOSITES,
+                 photosite_sigma_px: float = PHOTOSITE_SIGMA_PX):
+        if set(photosites) - set("rgb"):
+            raise ValueError(f"albedo option photosites={photosites!r}: must name channels among 'r', 'g', 'b' "
+                             "(\"\" reads the demosaiced image)")
         meta = ctx.source.meta
         self.meta = meta
         self.K_rgb, self.K_depth = intrinsics(meta["rgb"]), intrinsics(meta["depth"])
@@ -142,6 +162,12 @@ class _Frames:
         self.P = np.asarray(geo.points_board, np.float32)
         self.N = np.asarray(geo.normals_board, np.float32)
         self.min_cos = min_cos
+        # the channels read from the mosaic, not the demosaiced image
+        self.photosites = tuple("rgb".index(c) for c in sorted(set(photosites)))
+        if not (photosite_sigma_px == 0 or photosite_sigma_px >= 0.2):
+            raise ValueError(f"albedo option photosite_sigma_px={photosite_sigma_px}: must be 0 (the nearest "
+                             "photosite) or at least 0.2")
+        self.photosite_sigma_px = float(photosite_sigma_px)
         self.lut = linear_lut(meta)
 
     def samples(self, depth_fr, rgb_fr):
@@ -154,10 +180,14 @@ class _Frames:
         T_br = T_bd @ self.T_depth_rgb
         rgb8 = _rgb8(rgb_fr)
         depth_m = depth_to_metres(depth_fr.data, self.meta["depth"])
-        idx, pix = project_visible(self.P, self.N, T_br, self.K_rgb, self.shape, depth_m=depth_m,
-                                   K_depth=self.K_depth, T_cam_depth=self.T_rgb_depth, min_cos=self.min_cos)
+        idx, uv = project_visible(self.P, self.N, T_br, self.K_rgb, self.shape, depth_m=depth_m,
+                                  K_depth=self.K_depth, T_cam_depth=self.T_rgb_depth, min_cos=self.min_cos,
+                                  subpixel=True)
+        pix = nearest_pixel(uv)
         codes = rgb8.reshape(-1, 3)[pix[:, 1] * rgb8.shape[1] + pix[:, 0]]
         L = self.lut[codes]
+        if rgb_fr.data.ndim == 2 and self.photosites:
+            L[:, self.photosites] = photosite_means(rgb_fr.data, uv, self.photosites, self.photosite_sigma_px, self.lut)
         white, _ = reference_white(rgb8, T_br, self.K_rgb, self.meta["markers"], lut=self.lut, depth_m=depth_m,
                                    K_depth=self.K_depth, T_rgb_depth=self.T_rgb_depth)
         if white is None:
@@ -216,7 +246,8 @@ def run_albedo(ctx: StageContext) -> Generator[Progress, None, AlbedoResult | No
         raise ValueError(f"albedo: reflectance labels ({n_pts}) and geometry points "
                          f"({len(geo.points_board)}) disagree")
     integ = make_integrator(ctx.settings.integrator, np.asarray(env.env_squares), alpha)
-    frames = _Frames(ctx, geo, float(opt("min_cos", 0.3)))
+    frames = _Frames(ctx, geo, float(opt("min_cos", 0.3)), str(opt("photosites", PHOTOSITES)),
+                     float(opt("photosite_sigma_px", PHOTOSITE_SIGMA_PX)))
     D = np.asarray(integ.diffuse(frames.N), np.float32)
     n_total = sum(1 for fr in ctx.source.frames(STAGE, ("rgb",)))
     # A robust rho_s pass comes before the first refinement: that rho_s sets what the refined
