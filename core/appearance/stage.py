@@ -82,7 +82,7 @@ from .rho_s import ESTIMATORS, MIN_WITHIN_POINTS, RHO_S_MAX, RhoSSums, biweight,
 
 STAGE = "albedo"
 RHO_S_SAMPLES = 1024
-# The channels a sample reads from the raw mosaic's nearest photosite of their colour.
+# The channels a sample reads from the raw mosaic's photosites of their colour, ...
 PHOTOSITES = "rgb"
 # ... averaged around the projection with Gaussian weights of this width (0: the nearest one).
 PHOTOSITE_SIGMA_PX = 0.7

@@ -98,7 +98,6 @@ def mosaic_grbg(rgb: np.ndarray) -> np.ndarray:
     return out
 
 
-
 def photosite_means(mosaic: np.ndarray, uv: np.ndarray, channels: tuple[int, ...], sigma_px: float,
                     lut: np.ndarray | None = None) -> np.ndarray:
     """Each of ``channels`` (0 R, 1 G, 2 B) from the photosites of a GRBG mosaic (H, W, both even)
@@ -124,7 +123,7 @@ def photosite_means(mosaic: np.ndarray, uv: np.ndarray, channels: tuple[int, ...
     if 0 < sigma_px < 0.2:
         # the nearest site's weight would underflow float32
         raise ValueError(f"photosite_means: sigma_px={sigma_px} must be 0 (the nearest) or at least 0.2")
-    pad = 2                                  # a cell's corner may lie 1 px out, on the lattice of 2 px
+    pad = 2                                  # a cell's far corner may lie 2 px out
     padded = np.pad(mosaic, pad, mode="reflect")
     # one look-up per pixel, not one per candidate (up to 8 per point)
     flat = (lut[padded] if lut is not None else padded).astype(np.float32).reshape(-1)
