@@ -117,6 +117,8 @@ def photosite_means(mosaic: np.ndarray, uv: np.ndarray, channels: tuple[int, ...
     The nearest photosite gives 0.33 and 1.0, sigma_px 0.5 0.39 and 0.77, 0.7 0.53 and 0.57
     (each averaged over where the position falls in the lattice).
     """
+    import cv2
+
     h, w = mosaic.shape
     if h % 2 or w % 2:
         raise ValueError(f"photosite_means: a GRBG mosaic has an even size, got {w}x{h}")
@@ -124,38 +126,41 @@ def photosite_means(mosaic: np.ndarray, uv: np.ndarray, channels: tuple[int, ...
         # the nearest site's weight would underflow float32
         raise ValueError(f"photosite_means: sigma_px={sigma_px} must be 0 (the nearest) or at least 0.2")
     pad = 2                                  # a cell's far corner may lie 2 px out
-    padded = np.pad(mosaic, pad, mode="reflect")
-    # one look-up per pixel, not one per candidate (up to 8 per point)
-    flat = (lut[padded] if lut is not None else padded).astype(np.float32).reshape(-1)
+    # Mirrored without repeating the edge (OpenCV's REFLECT_101), an even pad keeps the pattern.
+    padded = cv2.copyMakeBorder(np.ascontiguousarray(mosaic), pad, pad, pad, pad, cv2.BORDER_REFLECT_101)
+    # One look-up per pixel, not one per candidate (up to 8 per point); OpenCV's is 4x numpy's.
+    flat = (cv2.LUT(padded, np.asarray(lut, np.float32)) if lut is not None else padded.astype(np.float32)).reshape(-1)
     wp = w + 2 * pad
     u = np.clip(uv[:, 0], 0, w - 1).astype(np.float32)
     v = np.clip(uv[:, 1], 0, h - 1).astype(np.float32)
     k2 = np.float32(-0.5 / sigma_px ** 2) if sigma_px > 0 else None
-    out = np.empty((len(u), len(channels)), np.float32)
-    for j, channel in enumerate(channels):
-        num = np.zeros(len(u), np.float32)
-        den = np.zeros(len(u), np.float32)
-        best = np.full(len(u), np.inf, np.float32)
-        for r, c, k in GRBG:
-            if k != channel:
-                continue
-            col = 2 * np.floor((u - c) / 2) + c              # the cell's top-left corner on this lattice
-            row = 2 * np.floor((v - r) / 2) + r
-            at = (row.astype(np.int64) + pad) * wp + col.astype(np.int64) + pad
-            dc, dr = u - col, v - row                        # in [0, 2)
-            if k2 is None:
-                near_c, near_r = dc > 1, dr > 1              # the nearer corner on each axis
-                d2 = np.where(near_c, 2 - dc, dc) ** 2 + np.where(near_r, 2 - dr, dr) ** 2
-                closer = d2 < best
-                best = np.where(closer, d2, best)
-                num = np.where(closer, flat[at + 2 * near_c + 2 * wp * near_r], num)
-                den[:] = 1.0
-                continue
-            # Separable: corner (row + 2 i, col + 2 j) weighs wr_i wc_j. One vector per corner
-            # (numpy sums a short last axis ten times slower than it adds rows).
-            wc0, wc1 = np.exp(k2 * dc ** 2), np.exp(k2 * (2 - dc) ** 2)
-            wr0, wr1 = np.exp(k2 * dr ** 2), np.exp(k2 * (2 - dr) ** 2)
-            num += wr0 * (wc0 * flat[at] + wc1 * flat[at + 2]) + wr1 * (wc0 * flat[at + 2 * wp] + wc1 * flat[at + 2 * wp + 2])
-            den += (wr0 + wr1) * (wc0 + wc1)
-        out[:, j] = num / den
-    return out
+    # Per column (row) parity of a lattice: its cell's left (top) corner, the position's offset
+    # from it in [0, 2), and the two corners' weights. The four lattices share them.
+    cells = {}
+    for axis, x in (("col", u), ("row", v)):
+        for parity in (0, 1):
+            corner = 2 * np.floor((x - parity) / 2) + parity
+            d = x - corner
+            w01 = (np.exp(k2 * d ** 2), np.exp(k2 * (2 - d) ** 2)) if k2 is not None else None
+            cells[axis, parity] = (corner.astype(np.int64) + pad, d, w01)
+    num = {ch: np.zeros(len(u), np.float32) for ch in channels}
+    den = {ch: np.zeros(len(u), np.float32) for ch in channels}
+    best = {ch: np.full(len(u), np.inf, np.float32) for ch in channels}
+    for r, c, ch in GRBG:
+        if ch not in num:
+            continue
+        (col, dc, wc), (row, dr, wr) = cells["col", c], cells["row", r]
+        at = row * wp + col
+        if k2 is None:
+            near_c, near_r = dc > 1, dr > 1                  # the nearer corner on each axis
+            d2 = np.where(near_c, 2 - dc, dc) ** 2 + np.where(near_r, 2 - dr, dr) ** 2
+            closer = d2 < best[ch]
+            best[ch] = np.where(closer, d2, best[ch])
+            num[ch] = np.where(closer, flat[at + 2 * near_c + 2 * wp * near_r], num[ch])
+            den[ch][:] = 1.0
+            continue
+        # Separable: corner (row + 2 i, col + 2 j) weighs wr_i wc_j. One vector per corner
+        # (numpy sums a short last axis ten times slower than it adds rows).
+        num[ch] += wr[0] * (wc[0] * flat[at] + wc[1] * flat[at + 2]) + wr[1] * (wc[0] * flat[at + 2 * wp] + wc[1] * flat[at + 2 * wp + 2])
+        den[ch] += (wr[0] + wr[1]) * (wc[0] + wc[1])
+    return np.stack([num[ch] / den[ch] for ch in channels], 1)
