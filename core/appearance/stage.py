@@ -164,6 +164,7 @@ class _Frames:
         self.min_cos = min_cos
         # the channels read from the mosaic, not the demosaiced image
         self.photosites = tuple("rgb".index(c) for c in sorted(set(photosites)))
+        self.from_image = tuple(ch for ch in range(3) if ch not in self.photosites)
         if not (photosite_sigma_px == 0 or photosite_sigma_px >= 0.2):
             raise ValueError(f"albedo option photosite_sigma_px={photosite_sigma_px}: must be 0 (the nearest "
                              "photosite) or at least 0.2")
@@ -185,9 +186,14 @@ class _Frames:
                                   subpixel=True)
         pix = nearest_pixel(uv)
         codes = rgb8.reshape(-1, 3)[pix[:, 1] * rgb8.shape[1] + pix[:, 0]]
-        L = self.lut[codes]
         if rgb_fr.data.ndim == 2 and self.photosites:
+            # only the channels the photosites leave to the image are looked up there
+            L = np.empty(codes.shape, np.float32)
             L[:, self.photosites] = photosite_means(rgb_fr.data, uv, self.photosites, self.photosite_sigma_px, self.lut)
+            if self.from_image:
+                L[:, self.from_image] = self.lut[codes[:, self.from_image]]
+        else:
+            L = self.lut[codes]
         white, _ = reference_white(rgb8, T_br, self.K_rgb, self.meta["markers"], lut=self.lut, depth_m=depth_m,
                                    K_depth=self.K_depth, T_rgb_depth=self.T_rgb_depth)
         if white is None:
