@@ -25,13 +25,11 @@ FULL = {"frames": None, "n_points": None, "texture_size": None, "render": True} 
 
 
 def recording(preset: str, frames: int | None, seed: int = 0) -> Path:
-    """The simulated recording's folder, written on first use."""
-    from appfusion.core.simulate.session import simulate_recording
+    """The simulated recording's folder, written on first use and again when the simulator
+    plans another session or its code changed."""
+    from appfusion.core.simulate.fingerprint import cached_recording
 
-    rec = CACHE / f"{preset}-{frames or 'default'}-s{seed}.afrec"
-    if not (rec / "frames.jsonl").is_file():
-        simulate_recording(preset, rec, seed=seed, frames=frames, overwrite=True)
-    return rec
+    return cached_recording(CACHE / f"{preset}-{frames or 'default'}-s{seed}.afrec", preset, seed, frames)
 
 
 def duration_s(rec: Path) -> float:

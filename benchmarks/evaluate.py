@@ -62,14 +62,12 @@ def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, 
     from ..appfusion_addon import batch
     from ..core.recording.reader import RecordingSource
     from ..core.session import Settings
-    from ..core.simulate.session import VirtualKinect, simulate_recording
+    from ..core.simulate.fingerprint import cached_recording
 
-    # Quick and full sessions of a preset are different recordings: cache each under its own name,
-    # and simulate again when the simulator now plans a different session (its frame count).
-    rec = root / f"{preset}-s{seed}-{frames or 'full'}.afrec"
-    if not (rec / "frames.jsonl").is_file() or len(RecordingSource(rec)) != len(VirtualKinect(preset, seed, frames)):
-        log(f"[evaluate] simulating {preset} (seed {seed})")
-        simulate_recording(preset, rec, seed=seed, frames=frames, overwrite=True, workers=os.cpu_count() or 1)
+    # Quick and full sessions of a preset are different recordings: cache each under its own name.
+    rec = cached_recording(root / f"{preset}-s{seed}-{frames or 'full'}.afrec", preset, seed, frames,
+                           workers=os.cpu_count() or 1,
+                           log=lambda why: log(f"[evaluate] simulating {preset} (seed {seed}): {why}"))
     src = RecordingSource(rec)
     # Evaluation uses the true cluster count, as a user would choose it for the object.
     materials = src.groundtruth.materials if src.groundtruth is not None else None
