@@ -140,11 +140,17 @@ def test_other_presets_render(preset, meshes_dir):
     assert f.data.shape == (480, 640) and f.data.dtype == np.uint8 and f.data.std() > 1
 
 
-def test_the_full_session_samples_the_mirror_ball_sweep_finer_than_it_counts():
+def test_the_full_session_samples_the_sweeps_finer_than_they_count():
     from collections import Counter
 
-    full = Counter(s.phase for s in VirtualKinect("three-materials", seed=0).shots)
-    assert full == {"environment": 240, "geometry": 80, "reflectance": 60, "albedo": 60}
+    vk_full = VirtualKinect("three-materials", seed=0)
+    full = Counter(s.phase for s in vk_full.shots)
+    assert full == {"environment": 240, "geometry": 80, "reflectance": 60, "albedo": 180}
+    assert len(vk_full) == 2 * sum(full.values())
+    # The albedo sweep keeps every second sensor frame of its 12 s.
+    t = np.array([s.t for s in vk_full.shots if s.phase == "albedo"])
+    np.testing.assert_allclose(np.diff(t), 2 / 30, atol=1e-9)
+    assert abs(t[-1] - t[0] + 2 / 30 - 12.0) < 1e-6
     # A 120-frame budget is shared as if the ball's sweep were 40 shots, and its 10 shots are
     # the first quarter of that 40-shot sweep: reduced sessions keep their make-up.
     small = VirtualKinect("three-materials", seed=0, frames=120)
@@ -155,3 +161,5 @@ def test_the_full_session_samples_the_mirror_ball_sweep_finer_than_it_counts():
                           if s.phase == "environment"])
     # Shot k of 40 sits half a 240-shot step from shot 6k + 3 of the full sweep (a few mm).
     np.testing.assert_allclose(ball, ball_full[6 * np.arange(10) + 3], atol=0.01)
+    # Its albedo sweep keeps every sixth sensor frame, as before the full one was sampled finer.
+    np.testing.assert_allclose(np.diff([s.t for s in small.shots if s.phase == "albedo"]), 6 / 30, atol=1e-9)

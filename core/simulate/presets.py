@@ -21,9 +21,9 @@ class PhasePlan:
 
     budget_shots: what the phase counts for when a session is scaled to a frame budget,
     and how finely the sweep that a shorter phase is the first part of is sampled
-    (default ``shots``). The mirror ball's full sweep is sampled finer than it counts, so
-    reduced sessions keep their old make-up while the full one gets the samples the
-    environment map needs.
+    (default ``shots``). The mirror ball's and the albedo sweeps of the full session are
+    sampled finer than they count, so reduced sessions keep their old make-up while the
+    full one gets the samples that the environment map and the albedo's percentiles need.
     """
 
     name: str
@@ -120,7 +120,10 @@ def _scan_phases(target_z: float) -> list[PhasePlan]:
         # Depth and IR stream together (paper §8), so the circles stay in view while fusing.
         PhasePlan("geometry", ("depth", "ir"), 80, Orbit(t, (0.50, 0.90), (20.0, 70.0), 1.2)),
         PhasePlan("reflectance", ("depth", "ir"), 60, Orbit(t, (0.40, 0.75), (15.0, 75.0), 1.5)),
-        PhasePlan("albedo", ("depth", "rgb"), 60, Orbit(t, (0.50, 1.00), (20.0, 70.0), 1.0)),
+        # Every second of the sweep's 360 sensor frames (12 s): rho_d's percentile and rho_s's
+        # least squares take every RGB frame they get.
+        PhasePlan("albedo", ("depth", "rgb"), 180, Orbit(t, (0.50, 1.00), (20.0, 70.0), 1.0),
+                  budget_shots=60),
     ]
 
 

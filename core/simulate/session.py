@@ -50,10 +50,11 @@ class VirtualKinect:
     """A simulated Kinect v1 session of a preset (a FrameSource).
 
     frames: about how many frames in all (every phase scaled alike by its
-    ``PhasePlan.weight``); None for the preset's full session (880 frames for the scan
-    presets, 480 of them the mirror ball's sweep sampled finely). Fewer frames make a shorter
-    scan, each phase the first part of its full sweep, not a sparser one: the tracker
-    sees the same motion between frames as in the full session.
+    ``PhasePlan.weight``); None for the preset's full session (1,120 frames for the scan
+    presets: the mirror ball's and the albedo sweeps sampled finer than they count, 480 and
+    360 frames). Fewer frames make a shorter scan, each phase the
+    first part of its sweep at its ``weight``'s sampling, not a sparser one: the same
+    session at any budget has the same motion between frames.
     """
 
     def __init__(self, preset: str = DEFAULT_PRESET, seed: int = 0, frames: int | None = None,
