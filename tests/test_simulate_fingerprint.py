@@ -37,3 +37,16 @@ def test_a_cached_recording_is_reused_only_when_count_and_simulator_match(tmp_pa
     mark.write_text(fp.simulator_digest() + "\n")
     assert fp.stale_reason(rec, 1120, 1120) is None
     assert Path(mark).read_text().strip() == fp.digest(fp.CORE.parent, fp.simulator_sources())
+
+
+def test_cached_recording_simulates_only_when_stale(tmp_path):
+    rec, why = tmp_path / "three-materials-s0-10.afrec", []
+    assert fp.cached_recording(rec, "three-materials", 0, 10, log=why.append) == rec
+    assert why == ["three-materials-s0-10.afrec is not recorded yet"]
+    first = (rec / "frames.jsonl").stat().st_mtime_ns
+    fp.cached_recording(rec, "three-materials", 0, 10, log=why.append)      # current: reused
+    assert len(why) == 1 and (rec / "frames.jsonl").stat().st_mtime_ns == first
+    (tmp_path / "three-materials-s0-10.afrec.simulator").write_text("an older simulator\n")
+    fp.cached_recording(rec, "three-materials", 0, 10, log=why.append)
+    assert why[1:] == ["three-materials-s0-10.afrec was made by another version of the simulator"]
+    assert fp.stale_reason(rec, 10, 10) is None

@@ -5,8 +5,8 @@ reused one whenever its frame count was the one the simulator plans, whatever ma
 Session 14's full-session figures came from such cached recordings, which a fresh simulation
 of the same code does not reproduce (three-materials seed 1: labels 0.9496 there, 0.9365
 fresh). The digest is kept beside the recording (``NAME.afrec.simulator``) and compared
-before the recording is reused. The meshes a preset reads from ../shared are
-not in it: they are data that does not change with the code.
+before the recording is reused. The meshes a preset reads from ../shared are not in it:
+they are data that does not change with the code.
 """
 from __future__ import annotations
 
@@ -78,6 +78,8 @@ def cached_recording(rec: Path, preset: str, seed: int, frames: int | None, work
     if why:
         if log is not None:
             log(why)
+        # A simulation cut off half way must not pass for a finished one of this simulator.
+        _mark(rec).unlink(missing_ok=True)
         simulate_recording(preset, rec, seed=seed, frames=frames, overwrite=True, workers=workers)
         _mark(rec).write_text(simulator_digest() + "\n")
     return rec

@@ -52,9 +52,9 @@ class VirtualKinect:
     frames: about how many frames in all (every phase scaled alike by its
     ``PhasePlan.weight``); None for the preset's full session (1,120 frames for the scan
     presets: the mirror ball's and the albedo sweeps sampled finer than they count, 480 and
-    360 frames). Fewer frames make a shorter scan, each phase the
-    first part of its sweep at its ``weight``'s sampling, not a sparser one: the same
-    session at any budget has the same motion between frames.
+    360 frames). Fewer frames make a shorter scan, each phase the first part of its sweep
+    sampled at its ``weight``, not a sparser one: every frame budget gives the same motion
+    between frames (the full session's finer sweeps move less).
     """
 
     def __init__(self, preset: str = DEFAULT_PRESET, seed: int = 0, frames: int | None = None,
