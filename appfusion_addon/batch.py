@@ -231,15 +231,15 @@ def _write_blender(sess: Session, output: Path, report: dict, render: bool, log,
 def demo(out: str | Path, frames: int | None = None, settings: Settings | None = None,
          force: bool = False, preset: str = "spot", log=_log) -> dict:
     """Simulate the built-in session (mirror ball, then the object) and scan it."""
-    from ..core.simulate.session import simulate_recording
+    from ..core.simulate.fingerprint import cached_recording
 
     out = Path(out).resolve()
-    rec = out / f"{preset}.afrec"
+    seed = settings.seed if settings else 0
     t0 = time.perf_counter()
-    if force or not (rec / "frames.jsonl").is_file():
-        log(f"[demo] simulating the virtual Kinect session '{preset}' -> {rec}")
-        simulate_recording(preset, rec, seed=(settings.seed if settings else 0), frames=frames,
-                           progress=progress_printer("simulate", log), overwrite=True, workers=os.cpu_count() or 1)
+    # Named for the session it holds, as evaluate's cache is: another seed or length is another recording.
+    rec = cached_recording(out / f"{preset}-s{seed}-{frames or 'full'}.afrec", preset, seed, frames,
+                           workers=os.cpu_count() or 1, progress=progress_printer("simulate", log), force=force,
+                           log=lambda why: log(f"[demo] simulating the virtual Kinect session '{preset}' ({why})"))
     log(f"[demo] simulation ready in {time.perf_counter() - t0:.1f} s")
     report = scan(str(rec), out / "asset", settings=settings, force=True, log=log)
     report["output_dir"] = str(out / "asset")

@@ -50,3 +50,12 @@ def test_cached_recording_simulates_only_when_stale(tmp_path):
     fp.cached_recording(rec, "three-materials", 0, 10, log=why.append)
     assert why[1:] == ["three-materials-s0-10.afrec was made by another version of the simulator"]
     assert fp.stale_reason(rec, 10, 10) is None
+
+
+def test_cached_recording_forced_and_with_progress(tmp_path):
+    rec, why, seen = tmp_path / "three-materials-s0-10.afrec", [], []
+    fp.cached_recording(rec, "three-materials", 0, 10, log=why.append)
+    fp.cached_recording(rec, "three-materials", 0, 10, log=why.append, force=True,
+                        progress=lambda done, total: seen.append((done, total)))
+    assert why[1] == "three-materials-s0-10.afrec: simulated again, as asked"
+    assert seen and seen[-1][0] == seen[-1][1] and fp.stale_reason(rec, 10, 10) is None

@@ -1,7 +1,8 @@
 """Which simulator made a cached recording: a digest of the sources the virtual Kinect runs.
 
-``evaluate`` and the pipeline benchmark keep their simulated recordings between runs, and
-reused one whenever its frame count was the one the simulator plans, whatever made it.
+``evaluate``, the pipeline benchmark and the demo keep their simulated recordings between
+runs, and reused one whenever its frame count was the one the simulator plans (the demo:
+whenever there was one), whatever made it.
 Session 14's full-session figures came from such cached recordings, which a fresh simulation
 of the same code does not reproduce (three-materials seed 1: labels 0.9496 there, 0.9365
 fresh). The digest is kept beside the recording (``NAME.afrec.simulator``) and compared
@@ -66,20 +67,23 @@ def stale_reason(rec: Path, n_recorded: int | None, n_planned: int) -> str | Non
 
 
 def cached_recording(rec: Path, preset: str, seed: int, frames: int | None, workers: int = 1,
-                     log=None) -> Path:
+                     log=None, progress=None, force: bool = False) -> Path:
     """The virtual session (preset, seed, frames) recorded at ``rec``: the cached recording
-    when :func:`stale_reason` finds none, else simulated now (``log(reason)`` first)."""
+    when :func:`stale_reason` finds none and ``force`` is off, else simulated now
+    (``log(reason)`` first; ``progress(done, total)`` as :func:`.session.simulate_recording`)."""
     from ..recording.reader import RecordingSource
     from .session import VirtualKinect, simulate_recording
 
     rec = Path(rec)
-    why = stale_reason(rec, len(RecordingSource(rec)) if (rec / "frames.jsonl").is_file() else None,
-                       len(VirtualKinect(preset, seed, frames)))
+    why = f"{rec.name}: simulated again, as asked" if force else \
+        stale_reason(rec, len(RecordingSource(rec)) if (rec / "frames.jsonl").is_file() else None,
+                     len(VirtualKinect(preset, seed, frames)))
     if why:
         if log is not None:
             log(why)
         # A simulation cut off half way must not pass for a finished one of this simulator.
         _mark(rec).unlink(missing_ok=True)
-        simulate_recording(preset, rec, seed=seed, frames=frames, overwrite=True, workers=workers)
+        simulate_recording(preset, rec, seed=seed, frames=frames, progress=progress, overwrite=True,
+                           workers=workers)
         _mark(rec).write_text(simulator_digest() + "\n")
     return rec
