@@ -19,7 +19,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from appfusion.core.geometry.fusion import ANCHORED_TRACKING, FusionParams, KinectFusion  # noqa: E402
+from appfusion.core.geometry.fusion import OBJECT_FUSION, KinectFusion, fusion_params  # noqa: E402
 from appfusion.core.geometry.icp import icp_point_to_plane  # noqa: E402
 from appfusion.core.geometry.markers import detect_circles  # noqa: E402
 from appfusion.core.geometry.registration import project_visible  # noqa: E402
@@ -31,7 +31,7 @@ from test_geometry_scene import (K_DEPTH, Scene, SceneSource, bunny_vertices_fac
 def _pipeline_s(shots: list) -> list[float]:
     """Seconds per frame of ``track_sequence`` over the shots, frames 4.. (after compilation)."""
     gen = track_sequence(SceneSource(meta(), shots), "geometry", ("geometry",), ("geometry",),
-                         FusionParams(**ANCHORED_TRACKING))
+                         fusion_params(OBJECT_FUSION, board_in_view=True))
     ticks = []
     try:
         while True:
@@ -55,7 +55,7 @@ def measure(n: int = 40, proj_repeats: int = 20) -> dict:
     irs = [render_ir(sc, T) for T in poses]
     r = {"pipeline": _pipeline_s([("geometry", k / 30, {"depth": depth_mm(d), "ir": ir})
                                   for k, (d, ir) in enumerate(zip(depths, irs))])}
-    kf = KinectFusion(K_DEPTH, (480, 640), FusionParams(**ANCHORED_TRACKING), poses[0])
+    kf = KinectFusion(K_DEPTH, (480, 640), fusion_params(OBJECT_FUSION, board_in_view=True), poses[0])
     r.update({"detect": [], "track": [], "integrate": [], "raycast": [], "icp": [], "project": [], "params": kf.p})
     for k, d in enumerate(depths):
         t0 = time.perf_counter()

@@ -75,7 +75,9 @@ def test_no_markers_keeps_camera_frame_geometry_with_a_warning():
 
 
 def test_object_outside_the_box_is_reported():
-    s, _, _ = _session(offset=(0.0, 0.12), n=4)
+    # Eight frames: from four, with the depth edges left out, the part outside the box is
+    # a thin rim (3 % of the surface, under the warning's 5 %; 7 % from eight frames).
+    s, _, _ = _session(offset=(0.0, 0.12), n=8)
     assert any("outside the box" in w for w in s.warnings["geometry"])
 
 
@@ -108,3 +110,23 @@ def test_fusion_options_by_field_name_over_the_anchored_settings():
     assert fusion_params({}, board_in_view=False).track_scale == FusionParams.track_scale
     with pytest.raises(ValueError, match="option geometry.voxel_m='fine'"):
         fusion_params({"voxel_m": "fine"}, board_in_view=False)
+
+
+@pytest.mark.parametrize("options, centred, edge_m", [({}, True, 0.02),
+                                                      ({"centred_tsdf": False, "edge_jump_m": 0}, False, 0.0)])
+def test_the_stage_fuses_the_exact_tsdf_without_depth_edges_unless_told_otherwise(monkeypatch, options, centred, edge_m):
+    from appfusion.core.geometry import stage
+    from appfusion.core.session import Progress, StageContext
+
+    handed = []
+
+    def tracked(src, stage_name, phases, integrate, params):
+        handed.append(params)
+        yield Progress("geometry", 0.0, "tracking")
+
+    monkeypatch.setattr(stage, "track_sequence", tracked)
+    src = SceneSource(meta(), [("geometry", 0.0, {"depth": np.zeros((480, 640), np.uint16)})])
+    ctx = StageContext("geometry", src, Settings(options={"geometry": {"voxel_m": 0.004, **options}}), {})
+    next(stage.run_geometry(ctx))
+    (p,) = handed
+    assert (p.centred_tsdf, p.edge_jump_m, p.voxel_m) == (centred, edge_m, 0.004)

@@ -48,8 +48,8 @@ class FusionParams:
     max_anchor_m: float = 0.01         # an anchor farther than this from its ray after alignment is dropped
     board_frames: int = 20             # board poses averaged into the board frame (one frame's is ~1-3 mm off)
     # Integrate at the nearest pixel and cast onto the trilinear zero level (newton_depth):
-    # the exact TSDF. Off by default: it cuts the ATE 2-3x, but the stages after geometry,
-    # tuned on the old model, lose on it (docs/geometry.md).
+    # the exact TSDF. Off here (the plain KinectFusion, and the environment stage's); the
+    # object scan turns it on (OBJECT_FUSION).
     centred_tsdf: bool = False
     # A depth pixel beside a hole or a jump larger than this is not integrated (0: all are).
     edge_jump_m: float = 0.0
@@ -59,6 +59,13 @@ class FusionParams:
 # steps leaves the ATE within 0.1 mm (three-materials 1.96 -> 1.99 mm, spot 2.36 -> 2.43 mm)
 # in half the time; depth alone (no board) drifts more at that resolution, so it keeps the defaults.
 ANCHORED_TRACKING = {"track_scale": 4, "iterations": (2, 3, 4)}
+
+# The object scan's fusion (the geometry stage): the exact TSDF, and no integration beside
+# depth holes and jumps, where the grazing pixels pull a projective TSDF in. On the fresh
+# full virtual sessions (three presets x three seeds) the ATE goes from about 2 mm to 0.7-1 mm
+# and the points from 0.6 mm inside the true surface to 0.3 mm, and the stages after geometry
+# gain more targets than they lose (docs/geometry.md, "The exact TSDF by default").
+OBJECT_FUSION = {"centred_tsdf": True, "edge_jump_m": 0.02}
 
 
 def fusion_params(options: dict, board_in_view: bool, stage: str = "geometry") -> FusionParams:

@@ -5,7 +5,8 @@ Every depth frame of the geometry, reflectance and albedo phases is tracked
 the capture box and sampled into the points of §4.1.
 
 Options (``ctx.settings.options["geometry"]``): any FusionParams field (voxel_m,
-depth_max_m, track_scale, iterations, outlier_m, ...), box_z_min_m (board clearance,
+depth_max_m, track_scale, iterations, outlier_m, ...; centred_tsdf and edge_jump_m default to
+``OBJECT_FUSION``'s, the exact TSDF without depth edges), box_z_min_m (board clearance,
 default 4 mm), smooth_radius_m and smooth_iterations (the vertex-normal filter, 6 mm x 2).
 """
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Generator
 import numpy as np
 
 from ..session import Progress, StageContext
-from .fusion import fusion_params
+from .fusion import OBJECT_FUSION, fusion_params
 from .markers import box_mask, box_overflow, crop_mesh
 from .points import SMOOTH_ITERATIONS, SMOOTH_RADIUS_M, sample_points
 from .tracking import track_sequence
@@ -45,7 +46,7 @@ def run_geometry(ctx: StageContext) -> Generator[Progress, None, GeometryResult 
         yield Progress("geometry", 1.0, "no geometry phase in this recording", warnings=list(ctx.warnings))
         return None
     opt = lambda k, d: ctx.settings.option("geometry", k, d)  # noqa: E731
-    params = fusion_params(ctx.settings.options.get("geometry", {}), "markers" in meta)
+    params = fusion_params({**OBJECT_FUSION, **ctx.settings.options.get("geometry", {})}, "markers" in meta)
     log = yield from track_sequence(src, "geometry", OBJECT_PHASES, ("geometry",), params)
     for w in log.warnings:
         ctx.warn(w)

@@ -12,7 +12,7 @@ neighbouring pixels and colours, which doubled the map's error.
 Options (``ctx.settings.options["environment"]``): reuse_exr (a ``*_squares.exr`` two-
 square image or an equirectangular EXR from an earlier capture on the same board: used
 as-is), max_fit_rms_m (default 2.5 mm), res (default 128), and any FusionParams field
-(voxel_m, default 3 mm; centred_tsdf, the exact TSDF, off as in the geometry stage: on the
+(voxel_m, default 3 mm; centred_tsdf, the exact TSDF, off, unlike the geometry stage: on the
 three-materials sweeps it halves the tracked rotations' error at seeds 1 and 2, the map's error at
 seeds 0 / 1 / 2 goes from 0.096 / 0.113 / 0.148 to 0.092 / 0.112 / 0.105, but the ball's
 centre then reads 0.9-1.1 mm high against 0.57 mm by default: docs/geometry.md).
