@@ -117,6 +117,37 @@ def test_reflectance_stage_fits_alpha_and_resumes(tmp_path):
     np.testing.assert_allclose(res3.leaf_sums, res.leaf_sums, rtol=1e-4, atol=1e-3)
 
 
+def test_no_sample_is_read_beside_the_silhouette():
+    # The sphere's outline is a depth edge: within edge_px of it a pixel of pose or surface
+    # error moves the sample on or off the object.
+    src = SphereSource(n_pairs=4)
+    geo = _geometry(src)
+    seen = {}
+    for px in (0, 5):
+        opts = {"reflectance": {**OPTS["reflectance"], "edge_px": px}}
+        ctx = StageContext("reflectance", src, Settings(n_points=3000, n_clusters=1, options=opts), {"geometry": geo})
+        _, prog = _run(run_reflectance(ctx))
+        seen[px] = next(p.preview["coverage"] for p in reversed(prog) if "coverage" in p.preview)
+    P = np.asarray(geo.points_board, np.float64)
+    # grazing in a frame: the view ray meets the sphere within 5 px (at 0.45 m, 5 / 580 rad) of its
+    # outline, and 1.5 px more for the pixel a point rounds to
+    grazing = np.zeros(len(P), int)
+    for T in src.poses:
+        to_cam = T[:3, 3] - P
+        dist = np.linalg.norm(to_cam, axis=1)
+        cos_view = (P / R_M * to_cam).sum(1) / dist
+        off_outline = np.arcsin(R_M / np.linalg.norm(T[:3, 3])) - np.arccos(np.clip(
+            (to_cam @ T[:3, 3]) / (dist * np.linalg.norm(T[:3, 3])), -1, 1))
+        grazing += (cos_view > 0) & (off_outline < 6.5 / 580)
+    lost = seen[0] - seen[5]
+    assert (lost >= 0).all() and lost.sum() > 0
+    # what is lost is the samples near the outline, and nothing far from it
+    assert lost[grazing == 0].sum() == 0 and lost.sum() <= grazing.sum()
+    with pytest.raises(ValueError, match="reflectance.edge_px=-1"):
+        _run(run_reflectance(StageContext("reflectance", src, Settings(
+            options={"reflectance": {"edge_px": -1}}), {"geometry": geo})))
+
+
 def test_refreshes_wait_for_frames_and_recording_time_and_a_cancel_keeps_what_was_fused(tmp_path):
     src = SphereSource()                           # 12 pairs, 1 s apart
     geo = _geometry(src)

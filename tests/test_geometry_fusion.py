@@ -210,3 +210,13 @@ def test_drop_depth_edges_clears_the_pixels_beside_holes_and_jumps():
     # a looser limit keeps the step; the hole's neighbours go at any limit
     loose = drop_depth_edges(d, 0.05)
     assert (loose[:, 4:6] > 0).all() and loose[1, 2] == 0
+
+
+def test_rings_of_depth_edges_reach_as_many_pixels_from_a_hole():
+    d = np.full((11, 11), 0.5, np.float32)
+    d[5, 5] = 0.0
+    r, c = np.mgrid[0:11, 0:11]
+    for rings in (1, 2, 3):
+        dropped = drop_depth_edges(d, 0.02, rings) == 0
+        # each ring takes the 4-neighbours of the holes so far: a diamond of that radius
+        np.testing.assert_array_equal(dropped, np.abs(r - 5) + np.abs(c - 5) <= rings)

@@ -14,8 +14,13 @@ per point so far, and ``"samples"``, their sum. The leaf buffers are checkpointe
 when the stage is cancelled, so that it can resume.
 
 Options (``settings.options["reflectance"]``): res, min_leaf, bistatic, diffuse,
-w_min, min_cos, refresh_every, refresh_s, checkpoint_every, and the reliability thresholds
-min_weight / min_coverage / w_entry.
+w_min, min_cos, refresh_every, refresh_s, checkpoint_every, the reliability thresholds
+min_weight / min_coverage / w_entry, and edge_px / edge_jump_m: no sample is read within
+``edge_px`` pixels (default 5; 0: everywhere) of a depth hole or of a jump over
+``edge_jump_m`` (2 cm). There a pose or surface error of a pixel moves the sample off the
+object, where the depth test drops it, or onto it, where it is kept: the kept ones, nearer
+the object's middle, are brighter, which lifts the grazing values and reads a broad lobe
+narrow (docs/reflectometry.md, "Samples off the depth edges").
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ import numpy as np
 from ..calib.depth import depth_to_metres, intrinsics
 from ..calib.ir_noise import background_from_unlit
 from ..frames import paired_with_depth
+from ..geometry.fusion import drop_depth_edges
 from ..geometry.registration import project_visible
 from ..session import Progress, StageContext
 from . import brdf_cut, hbsab
@@ -116,6 +122,8 @@ class _Options:
     diffuse: str
     w_min: float
     min_cos: float
+    edge_px: int
+    edge_jump_m: float
     refresh_every: int
     refresh_s: float
     checkpoint_every: int
@@ -130,8 +138,14 @@ def _options(ctx: StageContext) -> _Options:
                              min_weight=float(o("min_weight", 200.0)),
                              min_coverage=float(o("min_coverage", 0.5)),
                              smooth=float(o("smooth", brdf_cut.CutConfig.smooth)), seed=int(ctx.settings.seed))
+    edge_px, edge_jump_m = int(o("edge_px", 5)), float(o("edge_jump_m", 0.02))
+    if not 0 <= edge_px <= 50:
+        raise ValueError(f"option reflectance.edge_px={edge_px}: must be between 0 and 50 pixels")
+    if not edge_jump_m > 0:
+        raise ValueError(f"option reflectance.edge_jump_m={edge_jump_m}: must be a depth jump above 0 m")
     return _Options(res, cut.min_leaf, bool(o("bistatic", True)), str(o("diffuse", "fit")),
-                    float(o("w_min", 2.0)), float(o("min_cos", 0.15)), max(1, int(o("refresh_every", 10))),
+                    float(o("w_min", 2.0)), float(o("min_cos", 0.15)), edge_px, edge_jump_m,
+                    max(1, int(o("refresh_every", 10))),
                     max(0.0, float(o("refresh_s", 1.0))), max(1, int(o("checkpoint_every", 30))), cut)
 
 
@@ -224,7 +238,8 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                 ctx.warn(msg)
                 warned.add(msg)
             T = T_all[k]
-            idx, pix = project_visible(points, normals, T, K_ir, ir.shape, depth_m=depth_m, K_depth=K_d,
+            seen_m = drop_depth_edges(depth_m, opt.edge_jump_m, opt.edge_px) if opt.edge_px else depth_m
+            idx, pix = project_visible(points, normals, T, K_ir, ir.shape, depth_m=seen_m, K_depth=K_d,
                                        min_cos=opt.min_cos)
             c = ir[pix[:, 1], pix[:, 0]].astype(np.float32)
             m = len(idx)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+import cv2
 import numpy as np
 
 from ..calib.depth import camera_rays
@@ -155,9 +156,13 @@ def newton_depth(depth_m: np.ndarray, corner_tsdf: np.ndarray, corner_w: np.ndar
     return np.where(depth_m > 0, depth_m + dz, 0).astype(np.float32)
 
 
-def drop_depth_edges(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
+_CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+
+
+def drop_depth_edges(depth_m: np.ndarray, jump_m: float, rings: int = 1) -> np.ndarray:
     """depth_m (H, W) with every pixel that has a 4-neighbour missing (0) or farther than
-    ``jump_m`` in depth set to 0 (missing); float32.
+    ``jump_m`` in depth set to 0 (missing), ``rings`` times over (each pass widens the holes
+    by a pixel); float32.
 
     The sensor drops out at grazing angles, so the pixels beside its holes are the grazing
     ones, where a projective TSDF is least reliable: their noise along the ray is several times
@@ -169,6 +174,11 @@ def drop_depth_edges(depth_m: np.ndarray, jump_m: float) -> np.ndarray:
         bad = (a <= 0) | (b <= 0) | (np.abs(a - b) > jump_m)
         ea |= bad
         eb |= bad
+    if rings > 1:
+        # Every jump is dropped on both sides by the first pass, so the later ones only widen
+        # the holes: a 4-neighbour dilation (1 ms for five at 640 x 480, eight times less than
+        # as many passes).
+        edge = cv2.dilate(edge.view(np.uint8), _CROSS, iterations=int(rings) - 1).view(bool)
     return np.where(edge, np.float32(0), d)
 
 
