@@ -176,8 +176,8 @@ def drop_depth_edges(depth_m: np.ndarray, jump_m: float, rings: int = 1) -> np.n
         eb |= bad
     if rings > 1:
         # Every jump is dropped on both sides by the first pass, so the later ones only widen
-        # the holes: a 4-neighbour dilation (1 ms for five at 640 x 480, eight times less than
-        # as many passes).
+        # the holes: a 4-neighbour dilation (five rings at 640 x 480: 1.6 ms, against 8.5 ms
+        # for five passes).
         edge = cv2.dilate(edge.view(np.uint8), _CROSS, iterations=int(rings) - 1).view(bool)
     return np.where(edge, np.float32(0), d)
 
