@@ -4,8 +4,9 @@ Per seen point the IR count becomes a reflectance value through the IR sensor mo
 (docs/architecture.md): ``counts = bg + c x^gamma``, ``x = g cos(theta_i) pi f_r / d_e^2``,
 so ``v = ((counts - bg))^(1/gamma) d_e^2 / cos(theta_i)`` is ``c^(1/gamma) g pi f_r``:
 proportional to the BRDF with the emitter's speckle gain g as multiplicative noise that
-averages out in the buffers (the paper's "noisy source"). The unknown gain c only scales
-rho_s, never alpha.
+averages out in the buffers (the paper's "noisy source"), or, where the white sheet has
+measured g per direction (:mod:`..calib.emitter_gain`), divided by it. The unknown gain c
+only scales rho_s, never alpha.
 
 With ``bistatic`` the emitter sits where the recording says; without it, at the camera
 centre (the paper's wi = wo, so the half vector is the view direction).
@@ -44,14 +45,16 @@ def counts_to_intensity(counts: jnp.ndarray, bg: float, gamma: float) -> jnp.nda
 def fuse_frame(leaf_sums: jnp.ndarray, points: jnp.ndarray, frames: jnp.ndarray, leaf_of_point: jnp.ndarray,
                idx: jnp.ndarray, counts: jnp.ndarray, valid: jnp.ndarray, cam_board: jnp.ndarray,
                emitter_board: jnp.ndarray, bg: jnp.ndarray, gamma: jnp.ndarray,
-               res: int, min_cos: float, bistatic: bool, saturation: float = 1023.0) -> jnp.ndarray:
+               res: int, min_cos: float, bistatic: bool, saturation: float = 1023.0,
+               gain: jnp.ndarray | None = None) -> jnp.ndarray:
     """Add one frame's samples into the leaves' buffers.
 
     leaf_sums: (L, res^2, NCH) float32, donated; points (N, 3), frames (N, 3, 3) local
     frames (rows t, b, n) and leaf_of_point (N,) int32 of all points; idx (S,) int32 seen
     points, counts (S,) float32 their IR counts, valid (S,) bool (False = padding);
     cam_board, emitter_board (3,) the receiver and emitter in the board frame;
-    bg, gamma: the IR calibration; counts at ``saturation`` are clipped readings.
+    bg, gamma: the IR calibration; counts at ``saturation`` are clipped readings; gain (S,)
+    the emitter's measured relative gain at each sample (None: not measured).
     """
     p = points[idx]
     F = frames[idx]
@@ -64,5 +67,7 @@ def fuse_frame(leaf_sums: jnp.ndarray, points: jnp.ndarray, frames: jnp.ndarray,
     wi_l = jnp.einsum("sij,sj->si", F, wi)
     x = counts_to_intensity(counts, bg, gamma)
     v = x * d_i[:, 0] ** 2 / jnp.maximum(wi_l[:, 2], 1e-6)
+    if gain is not None:
+        v = v / gain
     return hbsab.update(leaf_sums, leaf_of_point[idx], wi_l, wo_l, v, valid, res=res, min_cos=min_cos,
                         saturated=counts >= saturation)

@@ -15,9 +15,11 @@ tied to the mean of s (E[g] = (k theta + 3.4) / 57.7).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+
+from .emitter_gain import EmitterGrid
 
 T_SHIFT, T_SCALE = 3.4, 57.7
 
@@ -25,11 +27,14 @@ T_SHIFT, T_SCALE = 3.4, 57.7
 @dataclass
 class SheetView:
     """One emitter-on IR frame of the sheet: counts (M,) at pixels the sheet fills and their
-    geometry factor r = d_e^2 / cos_i (M,) (m^2); distance_m is the sheet's median depth."""
+    geometry factor r = d_e^2 / cos_i (M,) (m^2); distance_m is the sheet's median depth;
+    cells (M,) int64 the emitter-gain cell of each pixel's sheet point (when asked for),
+    else (0,)."""
 
     counts: np.ndarray
     r: np.ndarray
     distance_m: float
+    cells: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def _plane(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -48,8 +53,9 @@ def _plane(points: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def sheet_view(ir: np.ndarray, depth_m: np.ndarray, K_ir: np.ndarray, K_depth: np.ndarray,
-               emitter_m: np.ndarray, frame: str = "", step: int = 2) -> SheetView:
-    """Fit the sheet's plane to the depth frame and intersect every ``step``-th IR pixel's ray with it."""
+               emitter_m: np.ndarray, frame: str = "", step: int = 2, grid: EmitterGrid | None = None) -> SheetView:
+    """Fit the sheet's plane to the depth frame and intersect every ``step``-th IR pixel's ray
+    with it; with ``grid``, also the emitter-gain cell of each kept sheet point."""
     hd, wd = depth_m.shape
     rr, cc = np.mgrid[0:hd:step, 0:wd:step]
     z = depth_m[rr, cc]
@@ -75,27 +81,40 @@ def sheet_view(ir: np.ndarray, depth_m: np.ndarray, K_ir: np.ndarray, K_depth: n
     d_e = np.linalg.norm(to_e, axis=1)
     cos_i = (to_e @ n) / d_e
     keep = cos_i > 0.2
+    cells = grid.cells(-to_e[keep]) if grid is not None else np.zeros(0, np.int64)
     return SheetView(ir[rows, cols][good][keep].astype(np.float64), (d_e ** 2 / cos_i)[keep],
-                     float(np.median(p[good][:, 2])))
+                     float(np.median(p[good][:, 2])), cells)
 
 
-def _s(view: SheetView, bg: float, gamma: float) -> np.ndarray:
+def sheet_s(view: SheetView, bg: float, gamma: float) -> np.ndarray:
+    """s = (counts - bg)^(1/gamma) r (M,) of a view: c^(1/gamma) g plus the sensor's noise."""
     y = view.counts - bg
     return np.sign(y) * np.abs(y) ** (1.0 / gamma) * view.r
 
 
-def gamma_by_stationarity(views: list[SheetView], bg: float, grid: np.ndarray | None = None
+def gamma_by_stationarity(views: list[SheetView], bg: float, step: float = 0.001
                           ) -> tuple[float, np.ndarray, np.ndarray]:
-    """The gamma whose s has the same median at every distance: (gamma, grid, cost (G,))."""
-    grid = np.round(np.arange(0.50, 1.5001, 0.001), 4) if grid is None else np.asarray(grid)
+    """The gamma in [0.5, 1.5] whose s has the same median at every distance, to ``step``:
+    (gamma, the gammas tried (G,), their cost (G,)). The cost, the variance of the views'
+    log medians, is smooth in gamma: a 0.01 grid, then ``step`` within 0.01 of its best,
+    tries 122 gammas where one 0.001 grid tries 1001 (100 s for 60 views at 2 px)."""
     if len({round(v.distance_m, 2) for v in views}) < 2:
         raise ValueError("IR response: the sheet must be seen at two or more distances")
-    # median(s) = median((counts - bg)^(1/gamma) r): precompute log terms per view.
-    cost = np.empty(len(grid))
-    for j, g in enumerate(grid):
-        med = np.array([np.median(np.log(np.maximum(_s(v, bg, g), 1e-12))) for v in views])
-        cost[j] = med.var()
-    return float(grid[np.argmin(cost)]), grid, cost
+
+    def cost(grid):
+        # median(s) = median((counts - bg)^(1/gamma) r), per view
+        return np.array([np.var([np.median(np.log(np.maximum(sheet_s(v, bg, g), 1e-12))) for v in views])
+                         for g in grid])
+
+    coarse = np.round(np.arange(0.50, 1.5001, 0.01), 4)
+    c_coarse = cost(coarse)
+    best = coarse[np.argmin(c_coarse)]
+    fine = np.round(np.arange(best - 0.01, best + 0.01 + step / 2, step), 4)
+    fine = fine[(fine >= 0.5) & (fine <= 1.5)]
+    grid = np.concatenate([coarse, fine])
+    c = np.concatenate([c_coarse, cost(fine)])
+    order = np.argsort(grid, kind="stable")
+    return float(grid[np.argmin(c)]), grid[order], c[order]
 
 
 def _gamma_cdf(t: np.ndarray, k: np.ndarray, theta: np.ndarray, terms: int = 120) -> np.ndarray:
@@ -186,7 +205,7 @@ def calibrate_response(views: list[SheetView], bg: float, max_saturated: float =
         raise ValueError("IR response: every view of the sheet saturates; record it from farther away")
     # The nearest clean distance has the best signal to noise for the distribution's shape.
     near = min(round(v.distance_m, 2) for v in clean)
-    s = np.concatenate([_s(v, bg, gamma) for v in clean if round(v.distance_m, 2) <= near + 0.05])
+    s = np.concatenate([sheet_s(v, bg, gamma) for v in clean if round(v.distance_m, 2) <= near + 0.05])
     k, theta, a, _ = shifted_gamma_fit(s)
     # s = c^(1/gamma) g and g = (t + 3.4) / 57.7, so a = c^(1/gamma) / 57.7.
     return IrResponse(gamma, k, theta, float((a * T_SCALE) ** gamma))
