@@ -46,6 +46,7 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
     from appfusion.core.brdf import brdf_cut, hbsab, synth
     from appfusion.core.brdf.fit import FitConfig, fit, fit_batch
     from appfusion.core.brdf.fusion import fuse_frame, padded_length
+    from appfusion.core.calib.emitter_gain import EmitterGain, EmitterGrid, ray_depths
     from appfusion.core.geometry.registration import project_visible
 
     P, N = synth.sphere_cap(n_points)
@@ -61,6 +62,15 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
     cnt_p = np.zeros(n_points, np.float32)
     fuse_ms, host_ms, seen_n = [], [], []
     ir = np.random.default_rng(0).integers(0, 1024, (488, 640)).astype(np.uint16)
+    # a calibrated Kinect: the emitter's gain map is looked up per sample
+    K = np.array([[580.0, 0, 319.5], [0, 580.0, 243.5], [0, 0, 1]])
+    K_d = np.array([[580.0, 0, 319.5], [0, 580.0, 239.5], [0, 0, 1]])
+    grid = EmitterGrid.for_camera(K, (488, 640), 0.075)
+    gain_map = EmitterGain(np.random.default_rng(1).uniform(0.5, 1.5, (grid.height, grid.width)).astype(np.float32),
+                           np.full((grid.height, grid.width), 60, np.int32), grid.f_px)
+    depth_m = np.full((480, 640), 0.5, np.float32)
+    e_depth = np.array([0.075, 0.0, 0.0])
+    gain_p = np.ones(n_points, np.float32)
     refresh_at = {n_frames - REFRESH_EVERY * j for j in range(n_refresh)}
     if min(refresh_at) < 1:
         raise ValueError(f"measure_live: {n_frames} frames leave no room for {n_refresh} refreshes "
@@ -70,17 +80,21 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
     ref, ref_cpu = [], []
     for i, (seen, counts, cam, em) in enumerate(synth.ir_frames(P, N, F, alpha, n_frames, seed=1), 1):
         t0 = time.perf_counter()
-        # what the stage does on the host per frame: gather counts at pixels, pad
+        # what the stage does on the host per frame: gather counts at pixels, look the
+        # emitter's gain up, pad
         pix = np.stack([seen % 640, seen % 488], 1)
         _ = ir[pix[:, 1], pix[:, 0]]
         m = len(seen)
+        z = ray_depths(depth_m, pix, K, K_d, P[seen, 2])
+        gain_p[:m] = gain_map.at(grid.cells_of_pixels(pix, z, K, e_depth))
         n_pad = padded_length(m, n_points)
         idx_p[:m], cnt_p[:m] = seen, counts
         valid = np.arange(n_pad) < m
         a = (jnp.asarray(idx_p[:n_pad]), jnp.asarray(cnt_p[:n_pad]), jnp.asarray(valid))
+        gain = jnp.asarray(gain_p[:n_pad])
         t1 = time.perf_counter()
         sums = fuse_frame(sums, Pj, Fj, Lj, *a, jnp.asarray(cam), jnp.asarray(em), jnp.float32(8.0),
-                          jnp.float32(0.9), res=res, min_cos=0.15, bistatic=True)
+                          jnp.float32(0.9), res=res, min_cos=0.15, bistatic=True, gain=gain)
         sums.block_until_ready()
         t2 = time.perf_counter()
         host_ms.append((t1 - t0) * 1e3)
@@ -93,7 +107,6 @@ def measure_live(n_points: int = 100_000, n_frames: int = 40, res: int = 32, n_r
             # the process's CPU time, all threads: it moves less with a shared machine's load
             ref_cpu.append((time.process_time() - c0) * 1e3)
     # registration of one frame (geometry.registration, another package) for scale
-    K = np.array([[580.0, 0, 319.5], [0, 580.0, 243.5], [0, 0, 1]])
     T = np.eye(4)
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])
     T[:3, 3] = [0, 0, 0.5]
@@ -143,7 +156,7 @@ def live(n_points: int = 100_000, n_frames: int = 40, res: int = 32) -> None:
           f"{int(med(r['seen']))} points seen per frame")
     print(" per-frame fusion (jitted scatter-add, padded as the stage pads, after compile): "
           f"median {med(r['fuse_ms']):.2f} ms "
-          f"(host gather + padding {med(r['host_ms']):.2f} ms) [target <= 10 ms]")
+          f"(host gather, gain lookup + padding {med(r['host_ms']):.2f} ms) [target <= 10 ms]")
     print(f" registration project_visible (geometry package): median {med(r['reg_ms']):.1f} ms")
     print(f" cluster refresh, warm-started, every {REFRESH_EVERY} frames while fusing (after compile): "
           f"median {med(r['refresh_ms']):.1f} ms "
@@ -167,7 +180,7 @@ def collect(quick: bool) -> list:
                                      note=note.lstrip("; "), **kw)
     mem = r["mem_mb"]
     return [M("brdf: IR fusion per frame", r["fuse_ms"], target="<= 10", extra={"host_ms": float(np.median(r["host_ms"]))}),
-            M("brdf: IR host gather + padding per frame", r["host_ms"]),
+            M("brdf: IR host gather, gain lookup + padding per frame", r["host_ms"]),
             M("brdf: cluster refresh (warm-started)", r["refresh_ms"], target="<= 100",
               extra={"fresh_ms": r["fresh_ms"], "last_ms": r["last_ms"], "cut_nodes": r["cut"],
                      "cpu_ms": float(np.median(r["refresh_cpu_ms"]))}),

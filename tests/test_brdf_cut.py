@@ -241,6 +241,11 @@ def test_profile_labels_tell_lobes_apart_from_their_tails():
     assert list(lab[:2]) == [0, 1]
     assert conf[0] > 20 and conf[1] > 20, conf
     assert conf[2] < 5, conf
+    # Only buffers that came within max_deg of their highlight are confident.
+    _, near = brdf_cut.profile_labels(bufs, alphas, fc, w_entry=2.0, max_deg=10.0)
+    _, far = brdf_cut.profile_labels(bufs, alphas, fc, w_entry=2.0, max_deg=5.0)
+    np.testing.assert_array_equal(near, conf)
+    assert np.all(far == 0)
     # One lobe: every buffer is it, with certainty; an empty buffer has no confidence.
     lab1, conf1 = brdf_cut.profile_labels(np.concatenate([bufs, np.zeros_like(bufs[:1])]), alphas[:1], fc, 2.0)
     assert np.all(lab1 == 0) and np.all(np.isinf(conf1[:3])) and conf1[3] == 0
@@ -295,6 +300,7 @@ def test_split_units_partition_the_nodes_leaves():
 def test_cut_config_refuses_unknown_choices():
     for bad, field in (({"alpha_fit": "median"}, "alpha_fit"), ({"pool": "some"}, "pool"),
                        ({"unreliable": "guess"}, "unreliable"), ({"smooth_band": -0.1}, "smooth_band"),
-                       ({"smooth": float("nan")}, "smooth"), ({"smooth_neighbours": 0}, "smooth_neighbours")):
+                       ({"smooth": float("nan")}, "smooth"), ({"smooth_neighbours": 0}, "smooth_neighbours"),
+                       ({"profile_max_deg": 0.0}, "profile_max_deg")):
         with pytest.raises(ValueError, match=field):
             brdf_cut.CutConfig(**bad)

@@ -6,6 +6,7 @@ import pytest
 
 from appfusion.core.brdf import synth
 from appfusion.core.brdf.stage import ReflectanceResult, run_reflectance
+from appfusion.core.calib.emitter_gain import EmitterGain
 from appfusion.core.calib.stage import run_calibrate
 from appfusion.core.frames import Frame
 from appfusion.core.session import Session, Settings, StageContext, load_arrays
@@ -19,7 +20,10 @@ R_M = 0.06
 class SphereSource:
     """Depth + IR frames of a Ward sphere at the origin (alpha 0.15), analytic ray casting."""
 
-    def __init__(self, n_pairs=12, phases=("geometry", "reflectance")):
+    def __init__(self, n_pairs=12, phases=("geometry", "reflectance"), pattern=None, speckle=True):
+        # pattern: an EmitterGain lighting the sphere, fixed in the emitter's frame; speckle:
+        # a fresh random gain per pixel and frame (the paper's noisy source)
+        self.pattern, self.speckle = pattern, speckle
         self.meta = {"depth": {"encoding": "depth-mm", "K": K_D, "width": 640, "height": 480},
                      "ir": {"K": K_IR, "width": 640, "height": 488}, "emitter": {"position_in_depth_m": [0.075, 0, 0]},
                      "phases": [{"name": p} for p in phases]}
@@ -64,7 +68,10 @@ class SphereSource:
             tan2 = (1 - ch**2) / np.maximum(ch**2, 1e-9)
             a = 0.15
             fr = 0.3 / np.pi + 0.1 * np.exp(-tan2 / a**2) / (4 * np.pi * a * a * np.sqrt(np.maximum(ci * co, 1e-9)))
-            g = (rng.gamma(1.6, 2.8, ci.shape) + 3.4) / 57.7
+            g = (rng.gamma(1.6, 2.8, ci.shape) + 3.4) / 57.7 if self.speckle else np.full(ci.shape, 0.137)
+            if self.pattern is not None:
+                p_e = (p.reshape(-1, 3) - T[:3, 3]) @ T[:3, :3] - np.array([0.075, 0, 0])
+                g = g * self.pattern.at(self.pattern.grid.cells(p_e)).reshape(g.shape)
             x = np.where(ok, g * np.clip(ci, 0, None) * np.pi * fr / d_e**2, 0.0)
             ir = np.clip(np.rint(8 + 700 * x**0.9 + rng.normal(0, 1, x.shape)), 0, 1023).astype(np.uint16)
             tt = float(k)
@@ -115,6 +122,44 @@ def test_reflectance_stage_fits_alpha_and_resumes(tmp_path):
     res3, _ = _run(run_reflectance(ctx3))
     assert res3.n_frames == 12
     np.testing.assert_allclose(res3.leaf_sums, res.leaf_sums, rtol=1e-4, atol=1e-3)
+
+
+def test_the_stage_divides_the_emitters_measured_gain_out():
+    from appfusion.core.calib.emitter_gain import EmitterGrid
+    from appfusion.core.calib.stage import IrCalibrationResult
+
+    grid = EmitterGrid.for_camera(np.array(K_IR), (488, 640), 0.075)
+    rng = np.random.default_rng(7)
+    t = rng.gamma(1.6, 2.8, (grid.height, grid.width)) + 3.4     # the paper's speckle, fixed per cell
+    pattern = EmitterGain((t / t.mean()).astype(np.float32),
+                          np.full((grid.height, grid.width), 60, np.int32), grid.f_px)
+    calib = dict(gamma=0.9, k=1.6, theta=2.8, gain_c=700.0, background=8.0, noise_sigma=1.0, n_dark_frames=20,
+                 distances_m=np.array([0.5, 0.9]))
+    plain, lit = SphereSource(n_pairs=6, speckle=False), SphereSource(n_pairs=6, pattern=pattern, speckle=False)
+    geo = _geometry(plain)
+    settings = Settings(n_points=3000, n_clusters=1, options={"reflectance": {**OPTS["reflectance"], "emitter_gain": True}})
+    sums = {}
+    for name, src, cal in (("plain", plain, IrCalibrationResult(**calib)),
+                           ("divided", lit, IrCalibrationResult(**calib, emitter_gain=pattern.gain,
+                                                                emitter_gain_samples=pattern.n_samples,
+                                                                emitter_gain_f_px=pattern.f_px)),
+                           ("kept", lit, IrCalibrationResult(**calib))):
+        res, _ = _run(run_reflectance(StageContext("reflectance", src, settings,
+                                                   {"geometry": geo, "calibrate": cal})))
+        assert res.emitter_gain == (name == "divided")
+        assert (name != "divided") == any("no emitter gain map" in m for m in res.messages)
+        W = res.leaf_sums[..., 0]
+        sums[name] = np.where(W > 2, res.leaf_sums[..., 1] / np.where(W > 0, W, 1), np.nan)
+    # each entry's mean reflectance nearer what it is without the pattern: half the error
+    # (the map's cells are read from millimetre depths: about 5 % of the samples, near a
+    # cell's edge, read its neighbour, and the pattern saturates some highlight samples)
+    both = np.isfinite(sums["plain"]) & np.isfinite(sums["divided"]) & np.isfinite(sums["kept"])
+    ref = sums["plain"][both]
+    err = {n: np.sqrt(np.mean((sums[n][both] - ref) ** 2)) / ref.mean() for n in ("divided", "kept")}
+    assert err["divided"] < 0.6 * err["kept"], err
+    with pytest.raises(ValueError, match="reflectance.emitter_gain='yes'"):
+        _run(run_reflectance(StageContext("reflectance", plain, Settings(
+            options={"reflectance": {"emitter_gain": "yes"}}), {"geometry": geo})))
 
 
 def test_no_sample_is_read_beside_the_silhouette():

@@ -50,8 +50,10 @@ class CutConfig:
     node, never seen near its highlight, can straddle materials) or "profile" (needs fit
     features: unreliable nodes are split into units of at most ``unit_points`` points;
     a unit whose own samples tell the clusters' lobes apart, the second-best lobe fitting
-    worse by ``confident_chi`` in chi-square units of the best one's residual, takes the
-    best; the other units vote as with "nearest", from reliable and confident leaves);
+    worse by ``confident_chi`` in chi-square units of the best one's residual, and its
+    buffer holding an entry within ``profile_max_deg`` of its normal
+    (:func:`.hbsab.closest_half_angle_deg`; 90: any), takes the best; the other units vote
+    as with "nearest", from reliable and confident leaves);
     pool: which nodes' buffers a cluster's fit pools, "all" or "reliable"
     (unreliable nodes add little highlight and may be mislabelled; with fit features also
     reliable nodes farther than pool_tol from their centre, which straddle materials);
@@ -88,6 +90,7 @@ class CutConfig:
     unreliable: str = "profile"
     unit_points: int = 400
     confident_chi: float = 20.0
+    profile_max_deg: float = 90.0
     pool: str = "reliable"
     pool_tol: float = 0.2
     alpha_fit: str = "shared"
@@ -120,6 +123,8 @@ class CutConfig:
                 raise ValueError(f"CutConfig.{name}={getattr(self, name)}: must be >= 0")
         if int(self.smooth_neighbours) < 1:
             raise ValueError(f"CutConfig.smooth_neighbours={self.smooth_neighbours}: must be >= 1")
+        if not 0.0 < float(self.profile_max_deg) <= 90.0:
+            raise ValueError(f"CutConfig.profile_max_deg={self.profile_max_deg}: must be in (0, 90] degrees")
         if not 0.0 < float(self.min_coverage) <= 1.0:
             raise ValueError(f"CutConfig.min_coverage={self.min_coverage}: must be in (0, 1]")
 
@@ -545,17 +550,21 @@ def leaf_chi(leaf_sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_ent
     return np.concatenate(chi), np.concatenate(n)
 
 
-def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_entry: float
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def profile_labels(sums: np.ndarray, alpha: np.ndarray, fit_cfg: FitConfig, w_entry: float,
+                   max_deg: float = 90.0) -> tuple[np.ndarray, np.ndarray]:
     """Which of K Ward lobes alpha (K,) explains each buffer (U, E, NCH) best (:func:`lobe_chi`).
 
     Returns labels (U,) and confidence (U,): how much worse the second-best lobe fits, in
     units of the best fit's residual variance per entry (0 when the samples cannot tell
-    the lobes apart, inf with one lobe).
+    the lobes apart, or when no entry of the buffer lies within ``max_deg`` of its normal;
+    inf with one lobe). A buffer of a lobe's far tail alone is flat: once the emitter's
+    speckle is divided out, small trends in it (a pedestal, albedo texture) read as a
+    confident lobe (docs/reflectometry.md, "The emitter's gain map").
     """
     chi, n = lobe_chi(sums, alpha, fit_cfg, w_entry)
     conf = np.sort(chi, 1)[:, 1] if len(alpha) > 1 else np.full(len(chi), np.inf)
-    return chi.argmin(1), np.where(n > 2, conf, 0.0)
+    seen = (n > 2) & ((hbsab.closest_half_angle_deg(sums, w_entry) <= max_deg) if max_deg < 90.0 else True)
+    return chi.argmin(1), np.where(seen, conf, 0.0)
 
 
 def _where(tree: CutTree, nodes: np.ndarray) -> str:
@@ -703,7 +712,8 @@ def refresh(tree: CutTree, leaf_sums: np.ndarray, k_wanted: int, cfg: CutConfig 
         if cfg.unreliable == "profile" and lost.any():
             units = split_units(tree, cut[~rel], cfg.unit_points)
             lo, hi = tree.leaf_lo[units], tree.leaf_hi[units]
-            ulab, uconf = profile_labels(range_sums(leaf_sums, lo, hi), np.exp(c[:, 0]), fit_cfg, cfg.w_entry)
+            ulab, uconf = profile_labels(range_sums(leaf_sums, lo, hi), np.exp(c[:, 0]), fit_cfg, cfg.w_entry,
+                                         cfg.profile_max_deg)
             for a, b, j in zip(lo[uconf >= cfg.confident_chi], hi[uconf >= cfg.confident_chi],
                                ulab[uconf >= cfg.confident_chi]):
                 leaf_label[a:b], leaf_known[a:b], lost[a:b] = j, True, False

@@ -2,8 +2,9 @@
 
 Consumes the depth+IR pairs of phase "reflectance" and the geometry stage's points and
 poses. Each pair is registered to the points (``project_visible``), converted to
-reflectance with the IR calibration (the "calibrate" stage's result, else gamma = 0.9
-and a background estimated from unlit pixels) and fused into the leaf HBSABs in one
+reflectance with the IR calibration (the "calibrate" stage's result, with the emitter's
+gain map divided out when it has one; else gamma = 0.9 and a background estimated from
+unlit pixels) and fused into the leaf HBSABs in one
 jitted call. The cut, clusters and alphas are refreshed for the live preview once at
 least ``refresh_every`` frames (default 10) and ``refresh_s`` seconds of the recording
 (default 1.0) have passed since the last refresh: a refresh costs 0.1-0.5 s at 100k points,
@@ -15,9 +16,11 @@ when the stage is cancelled, so that it can resume.
 
 Options (``settings.options["reflectance"]``): res, min_leaf, bistatic, diffuse,
 w_min, min_cos, refresh_every, refresh_s, checkpoint_every, the reliability thresholds
-min_weight / min_coverage / w_entry, and edge_px / edge_jump_m: no sample is read within
+min_weight / min_coverage / w_entry, smooth and profile_max_deg (:class:`.brdf_cut.CutConfig`),
+and edge_px / edge_jump_m: no sample is read within
 ``edge_px`` pixels (default 5; 0: everywhere) of a depth hole or of a jump over
-``edge_jump_m`` (2 cm). There a pose or surface error of a pixel moves the sample off the
+``edge_jump_m`` (2 cm); emitter_gain (default EMITTER_GAIN): divide the calibration's
+emitter gain map out of each sample. There a pose or surface error of a pixel moves the sample off the
 object, where the depth test drops it, or onto it, where it is kept: the kept ones, nearer
 the object's middle, are brighter, which lifts the grazing values and reads a broad lobe
 narrow (docs/reflectometry.md, "Samples off the depth edges").
@@ -31,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..calib.depth import depth_to_metres, intrinsics
+from ..calib.emitter_gain import ray_depths
 from ..calib.ir_noise import background_from_unlit
 from ..frames import paired_with_depth
 from ..geometry.fusion import drop_depth_edges
@@ -44,6 +48,9 @@ STAGE = "reflectance"
 DEFAULT_GAMMA = 0.9
 SATURATED = 1023
 COVERAGE_EVERY = 4     # frames: 7.5 Hz at 30 fps, what the live view refreshes at
+# Divide the calibration's emitter gain map out of each sample (docs/reflectometry.md, "The
+# emitter's gain map"): off by default while the labels it gives are measured worse.
+EMITTER_GAIN = False
 # The alpha_sigma of a cluster whose samples do not determine alpha (a singular Gauss-Newton
 # matrix, e.g. no usable entry): the width of alpha's whole admissible range, i.e. nothing
 # is known beyond the range. Such a cluster also has fit_ok False.
@@ -64,7 +71,8 @@ class ReflectanceResult:
     ranges of the cut's nodes, and the cut's alpha_fit and shared_min_alpha
     (:class:`.brdf_cut.CutConfig`; a result saved before these were kept reads as "pooled"
     over every leaf); the settings the fit used (res, bistatic, diffuse, w_min, percentile)
-    and the IR calibration (gamma, background).
+    and the IR calibration (gamma, background, and whether the emitter's gain map was
+    divided out: emitter_gain).
     """
 
     labels: np.ndarray
@@ -90,6 +98,7 @@ class ReflectanceResult:
     percentile: float = 5.0
     gamma: float = DEFAULT_GAMMA
     background: float = 0.0
+    emitter_gain: bool = False
     n_frames: int = 0
     messages: list = field(default_factory=list)
 
@@ -97,7 +106,7 @@ class ReflectanceResult:
     def from_clusters(cls, cl: brdf_cut.Clusters, tree: brdf_cut.CutTree, leaf_sums: np.ndarray,
                       cut: brdf_cut.CutConfig, fit_cfg: FitConfig, **rest) -> "ReflectanceResult":
         """The result of the clustering ``cl`` of ``tree``'s leaf buffers (L, E, NCH), made
-        with ``cut`` and ``fit_cfg``; rest: gamma, background, n_frames, messages."""
+        with ``cut`` and ``fit_cfg``; rest: gamma, background, emitter_gain, n_frames, messages."""
         return cls(
             labels=cl.labels.astype(np.int32), alpha=cl.alpha, alpha_sigma=determined_sigma(cl.alpha_sigma),
             fit_rms=cl.rms, n_samples=cl.n_samples, fit_ok=cl.ok, rho_s_ir=cl.rho_s, diffuse_ir=cl.diffuse,
@@ -124,6 +133,7 @@ class _Options:
     min_cos: float
     edge_px: int
     edge_jump_m: float
+    emitter_gain: bool
     refresh_every: int
     refresh_s: float
     checkpoint_every: int
@@ -137,14 +147,19 @@ def _options(ctx: StageContext) -> _Options:
     cut = brdf_cut.CutConfig(min_leaf=int(o("min_leaf", 32)), w_entry=float(o("w_entry", 2.0)),
                              min_weight=float(o("min_weight", 200.0)),
                              min_coverage=float(o("min_coverage", 0.5)),
-                             smooth=float(o("smooth", brdf_cut.CutConfig.smooth)), seed=int(ctx.settings.seed))
+                             smooth=float(o("smooth", brdf_cut.CutConfig.smooth)),
+                             profile_max_deg=float(o("profile_max_deg", brdf_cut.CutConfig.profile_max_deg)),
+                             seed=int(ctx.settings.seed))
     edge_px, edge_jump_m = int(o("edge_px", 5)), float(o("edge_jump_m", 0.02))
     if not 0 <= edge_px <= 50:
         raise ValueError(f"option reflectance.edge_px={edge_px}: must be between 0 and 50 pixels")
     if not edge_jump_m > 0:
         raise ValueError(f"option reflectance.edge_jump_m={edge_jump_m}: must be a depth jump above 0 m")
+    emitter_gain = o("emitter_gain", EMITTER_GAIN)
+    if not isinstance(emitter_gain, bool):
+        raise ValueError(f"option reflectance.emitter_gain={emitter_gain!r}: must be true or false")
     return _Options(res, cut.min_leaf, bool(o("bistatic", True)), str(o("diffuse", "fit")),
-                    float(o("w_min", 2.0)), float(o("min_cos", 0.15)), edge_px, edge_jump_m,
+                    float(o("w_min", 2.0)), float(o("min_cos", 0.15)), edge_px, edge_jump_m, emitter_gain,
                     max(1, int(o("refresh_every", 10))),
                     max(0.0, float(o("refresh_s", 1.0))), max(1, int(o("checkpoint_every", 30))), cut)
 
@@ -185,6 +200,7 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
     calib = ctx.results.get("calibrate")
     gamma = float(getattr(calib, "gamma", DEFAULT_GAMMA)) if calib is not None else DEFAULT_GAMMA
     bg = float(calib.background) if calib is not None else None
+    gain_map = calib.gain_map() if calib is not None and opt.emitter_gain else None
 
     ck = ctx.checkpoint or {}
     n_pts = len(points)
@@ -204,9 +220,15 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
     idx_p = np.zeros(n_pts, np.int32)
     cnt_p = np.zeros(n_pts, np.float32)
     val_p = np.zeros(n_pts, bool)
+    gain_p = np.ones(n_pts, np.float32)
     clusters: brdf_cut.Clusters | None = None
     expected = None
     warned: set[str] = set()
+    if opt.emitter_gain and gain_map is None:
+        msg = ("option reflectance.emitter_gain: the IR calibration has no emitter gain map (name a white-sheet "
+               "recording in calibrate.recording): the samples keep the emitter's speckle")
+        ctx.warn(msg)
+        warned.add(msg)
     next_frame = start
 
     def snapshot(restart: bool, last: bool = False) -> brdf_cut.Clusters:
@@ -248,11 +270,15 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
             val_p[m:n_pad] = False
             coverage[idx] += 1         # idx is unique
             emitter = T[:3, :3] @ e_depth + T[:3, 3]
+            if gain_map is not None:
+                z = ray_depths(depth_m, pix, K_ir, K_d, (points[idx] - T[:3, 3]) @ T[:3, 2])
+                gain_p[:m] = gain_map.at(gain_map.grid.cells_of_pixels(pix, z, K_ir, e_depth))
             leaf_sums = fuse_frame(leaf_sums, pts_j, frames_j, leaf_j, jnp.asarray(idx_p[:n_pad]),
                                    jnp.asarray(cnt_p[:n_pad]), jnp.asarray(val_p[:n_pad]),
                                    jnp.asarray(T[:3, 3], jnp.float32),
                                    jnp.asarray(emitter, jnp.float32), jnp.float32(bg), jnp.float32(gamma),
-                                   res=opt.res, min_cos=opt.min_cos, bistatic=opt.bistatic, saturation=SATURATED)
+                                   res=opt.res, min_cos=opt.min_cos, bistatic=opt.bistatic, saturation=SATURATED,
+                                   gain=None if gain_map is None else jnp.asarray(gain_p[:n_pad]))
             n_frames += 1
             frac = min(0.99, n_frames / expected)
             if n_frames % opt.checkpoint_every == 0:
@@ -285,6 +311,7 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                    warnings=messages)
     return ReflectanceResult.from_clusters(clusters, tree, leaf_sums, opt.cut, fit_cfg, gamma=gamma,
                                            background=float(bg), n_frames=n_frames,
+                                           emitter_gain=gain_map is not None,
                                            messages=messages + sorted(warned))
 
 
