@@ -228,14 +228,29 @@ def _write_blender(sess: Session, output: Path, report: dict, render: bool, log,
     return out
 
 
+def virtual_white_sheet(folder: Path, seed: int, force: bool = False, log=_log) -> Path:
+    """The virtual Kinect's white-sheet session at ``seed`` (the same virtual device, so the
+    same emitter pattern, as every preset's session at that seed), cached in ``folder``."""
+    from ..core.simulate.fingerprint import cached_recording
+
+    return cached_recording(Path(folder) / f"white-sheet-s{seed}.afrec", "white-sheet", seed, None,
+                            workers=os.cpu_count() or 1, force=force,
+                            log=lambda why: log(f"[calibrate] simulating the virtual white sheet ({why})"))
+
+
 def demo(out: str | Path, frames: int | None = None, settings: Settings | None = None,
          force: bool = False, preset: str = "spot", log=_log) -> dict:
-    """Simulate the built-in session (mirror ball, then the object) and scan it."""
+    """Simulate the built-in session (the white sheet, the mirror ball, then the object) and
+    scan it, calibrated on the sheet unless ``settings`` name another calibration."""
     from ..core.simulate.fingerprint import cached_recording
 
     out = Path(out).resolve()
     seed = settings.seed if settings else 0
+    settings = settings or Settings()
     t0 = time.perf_counter()
+    calib = settings.options.setdefault("calibrate", {})
+    if not calib.get("recording"):
+        calib["recording"] = str(virtual_white_sheet(out, seed, force=force, log=log))
     # Named for the session it holds, as evaluate's cache is: another seed or length is another recording.
     rec = cached_recording(out / f"{preset}-s{seed}-{frames or 'full'}.afrec", preset, seed, frames,
                            workers=os.cpu_count() or 1, progress=progress_printer("simulate", log), force=force,

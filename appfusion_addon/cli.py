@@ -35,6 +35,9 @@ def _add_settings_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--integrator", choices=("fast", "haar", "exact"), default="fast")
     p.add_argument("--texture-size", type=int, choices=(256, 512, 1024, 2048, 4096), default=2048)
     p.add_argument("--seed", type=_positive_int("--seed", 0, 2**31 - 1), default=0)
+    p.add_argument("--ir-calibration", type=Path, default=None, metavar="AFREC",
+                   help="a white-sheet recording of the same Kinect (IR response and the emitter's gain per "
+                        "direction), for a recording without its own calibrate phase; the demo records its own")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -94,8 +97,9 @@ def _parser() -> argparse.ArgumentParser:
 def _settings(args):
     from ..core.session import Settings
 
+    options = {"calibrate": {"recording": str(args.ir_calibration)}} if args.ir_calibration else {}
     return Settings(n_points=args.points, n_clusters=args.clusters or 3, integrator=args.integrator,
-                    texture_size=args.texture_size, seed=args.seed).validate()
+                    texture_size=args.texture_size, seed=args.seed, options=options).validate()
 
 
 def _cmd_test(args) -> int:

@@ -74,6 +74,10 @@ class AppFusionSettings(bpy.types.PropertyGroup):
     output_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH",
                                          description="Folder for the scan's asset (blank: the data folder)")
     scan_name: bpy.props.StringProperty(name="Scan name", default="AppFusionScan")
+    ir_calibration_path: bpy.props.StringProperty(
+        name="IR calibration", subtype="DIR_PATH",
+        description="A white-sheet recording (.afrec) of this Kinect: its IR response and the emitter's gain "
+                    "per direction, used when the scan's own recording has no calibrate phase")
     playback_rate: bpy.props.FloatProperty(
         name="Playback speed", default=1.0, min=0.0, max=16.0,
         description="Recordings play back at this multiple of their recorded rate (0: as fast as the stages go)")

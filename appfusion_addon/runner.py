@@ -102,8 +102,10 @@ _LIVE: dict[str, LiveScan] = {}
 
 def settings_from_props(props) -> Settings:
     """Session Settings from the scene's AppFusionSettings, validated."""
+    cal = props.ir_calibration_path
+    options = {"calibrate": {"recording": str(Path(cal).expanduser())}} if cal else {}
     return Settings(n_points=props.n_points, n_clusters=props.n_clusters, integrator=props.integrator,
-                    texture_size=int(props.texture_size), seed=props.seed).validate()
+                    texture_size=int(props.texture_size), seed=props.seed, options=options).validate()
 
 
 def session_dir(props, data_folder: str | None) -> Path:

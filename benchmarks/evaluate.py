@@ -29,11 +29,15 @@ TARGETS = {
     "rho_s_rel_err_max": ("<=", 0.15),
     "render_psnr_db": (">=", 30.0),
     "sevenscenes_ate_m": ("<=", 0.03),
+    "ir_gamma_err": ("<=", 0.03),
+    "ir_background_err": ("<=", 1.0),
     "sim51_alpha_err_max_paper": ("<=", 0.0026),
     "sim51_alpha_err_max_bistatic": ("<=", 0.001),
 }
-# Figures shown without a target: what the capture let the IR samples tell apart.
-DIAGNOSTICS = ("near_highlight_share", "label_accuracy_near_highlight", "label_accuracy_spread")
+# Figures shown without a target: what the capture let the IR samples tell apart, and how
+# well the white sheet measured the emitter's pattern.
+DIAGNOSTICS = ("near_highlight_share", "label_accuracy_near_highlight", "label_accuracy_spread",
+               "emitter_gain_rel_err")
 PRESET_TARGETS = {
     "fig7-ball": {"label_accuracy": (">=", 0.80), "alpha_rel_err_max": ("<=", 0.15)},
 }
@@ -69,10 +73,13 @@ def evaluate_preset(preset: str, root: Path, frames: int | None, seed: int = 0, 
                            workers=os.cpu_count() or 1,
                            log=lambda why: log(f"[evaluate] simulating {preset} (seed {seed}): {why}"))
     src = RecordingSource(rec)
-    # Evaluation uses the true cluster count, as a user would choose it for the object.
+    # Evaluation uses the true cluster count, as a user would choose it for the object, and
+    # the IR calibration of the same virtual Kinect, as a user would record it once.
     materials = src.groundtruth.materials if src.groundtruth is not None else None
     k = len(materials) if materials else 3
-    settings = Settings(n_clusters=max(1, k), texture_size=512, seed=seed).validate()
+    sheet = batch.virtual_white_sheet(root, seed, log=log)
+    settings = Settings(n_clusters=max(1, k), texture_size=512, seed=seed,
+                        options={"calibrate": {"recording": str(sheet)}}).validate()
     t0 = time.perf_counter()
     report = batch.scan(str(rec), root / f"{preset}-s{seed}-{frames or 'full'}-asset", settings=settings, force=True,
                         render=False, log=lambda m: None, source=src)

@@ -61,7 +61,7 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
     The board frame is defined only up to a quarter turn about z (four identical circles),
     so the estimate is first rotated by the quarter turn that best fits the true poses.
     """
-    out: dict = {}
+    out: dict = ir_calibration_figures(results.get("calibrate"), gt)
     geo = results.get("geometry")
     poses = _get(gt, "poses")
     S = np.eye(4)
@@ -119,6 +119,33 @@ def accuracy_figures(results: dict, gt, meta: dict) -> dict:
             out["rho_s_rel_sigma"] = [float(np.max(sigma[e]) / max(float(np.max(alb.rho_s[e])), 1e-6))
                                       for e, t in mapping.items() if np.max(rs_true[t]) > 0]
         out["rho_s_rel_err_max"] = max(rel_s) if rel_s else None
+    return out
+
+
+def ir_calibration_figures(calib, gt) -> dict:
+    """The IR calibration against the virtual Kinect it was made for (the scan's ground
+    truth names the same device's sensor): the error of gamma and of the background
+    (counts), and the emitter gain map's median relative error per measured cell against
+    the simulator's pattern, where the two grids share their cells (same pitch, centred)."""
+    sensor = gt.json("sensor.json") if calib is not None and hasattr(gt, "json") else None
+    if not sensor or "ir" not in sensor:
+        return {}
+    ir = sensor["ir"]
+    out = {"ir_gamma_err": abs(float(calib.gamma) - float(ir["response_gamma"])),
+           "ir_background_err": abs(float(calib.background) - float(ir["background"]))}
+    gm = calib.gain_map()
+    pattern = (gt.npz("emitter.npz") or {}).get("gain")
+    if gm is None or pattern is None or float(ir.get("pattern_f_px", 0)) != gm.f_px:
+        return out
+    dv, du = (np.array(pattern.shape) - gm.gain.shape) // 2
+    if dv < 0 or du < 0:
+        return out
+    truth = pattern[dv:dv + gm.gain.shape[0], du:du + gm.gain.shape[1]].astype(np.float64)
+    from .calib.emitter_gain import MIN_SAMPLES
+
+    m = gm.n_samples >= MIN_SAMPLES
+    if m.any():
+        out["emitter_gain_rel_err"] = float(np.median(np.abs(gm.gain[m] / (truth[m] / truth[m].mean()) - 1)))
     return out
 
 

@@ -79,7 +79,8 @@ def draw_clusters(layout, props) -> None:
 def draw_settings(layout, props) -> None:
     box = layout.box()
     box.label(text="Settings")
-    for key in ("n_clusters", "n_points", "integrator", "texture_size", "scan_name", "output_dir"):
+    for key in ("n_clusters", "n_points", "integrator", "texture_size", "scan_name", "output_dir",
+                "ir_calibration_path"):
         box.prop(props, key)
 
 

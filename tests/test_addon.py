@@ -34,6 +34,17 @@ def test_settings_defaults_and_stage_rows(empty_scene):
     assert props.stage("albedo").name == "albedo" and len(props.stages) == 6
 
 
+def test_the_ir_calibration_recording_reaches_the_calibrate_stage(empty_scene):
+    from pathlib import Path
+
+    from appfusion.appfusion_addon.runner import settings_from_props
+
+    props = empty_scene.appfusion
+    assert settings_from_props(props).options == {}
+    props.ir_calibration_path = "~/sheet.afrec"
+    assert settings_from_props(props).option("calibrate", "recording", None) == str(Path("~/sheet.afrec").expanduser())
+
+
 def test_preferences_registered(blender):
     from appfusion.appfusion_addon import preferences
 

@@ -78,3 +78,29 @@ def test_near_highlight_labels_use_the_all_points_matching():
     assert abs(spread - 4 / 6) < 1e-12
     assert report._near_highlight_labels(types.SimpleNamespace(leaf_sums=np.zeros(0), leaf_of_point=np.zeros(0)),
                                          np.zeros(0), truth, {}) == {}
+
+
+def test_ir_calibration_figures_against_the_virtual_sensor(tmp_path):
+    import json
+
+    from appfusion.core.calib.stage import IrCalibrationResult
+    from appfusion.core.recording.reader import GroundTruth
+
+    rng = np.random.default_rng(0)
+    pattern = (rng.gamma(1.6, 2.8, (72, 96)) + 3.4) / 57.7          # the simulator's cells
+    (tmp_path / "sensor.json").write_text(json.dumps({"ir": {"response_gamma": 0.9, "background": 8.0,
+                                                            "pattern_f_px": 58.0}}))
+    np.savez(tmp_path / "emitter.npz", gain=pattern.astype(np.float32))
+    crop = pattern[6:66, 8:88]                                       # a centred 60 x 80 map of the same cells
+    gain = crop / crop[5:].mean() * (1 + 0.02 * rng.choice([-1, 1], crop.shape))
+    n = np.full(crop.shape, 30, np.int32)
+    n[:5] = 0                                                        # unmeasured rows do not count
+    gain[:5] = 9.0
+    cal = IrCalibrationResult(0.92, 1.6, 2.8, 700.0, 7.4, 1.0, 20, np.array([0.5, 0.9]),
+                              emitter_gain=gain.astype(np.float32), emitter_gain_samples=n, emitter_gain_f_px=58.0)
+    f = report.ir_calibration_figures(cal, GroundTruth(tmp_path))
+    assert abs(f["ir_gamma_err"] - 0.02) < 1e-9 and abs(f["ir_background_err"] - 0.6) < 1e-9
+    assert abs(f["emitter_gain_rel_err"] - 0.02) < 1e-6
+    other_pitch = IrCalibrationResult(**{**cal.__dict__, "emitter_gain_f_px": 580.0})
+    assert "emitter_gain_rel_err" not in report.ir_calibration_figures(other_pitch, GroundTruth(tmp_path))
+    assert report.ir_calibration_figures(None, GroundTruth(tmp_path)) == {}
