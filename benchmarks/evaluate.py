@@ -13,24 +13,18 @@ import os
 import time
 from pathlib import Path
 
+from ..core.report import TARGETS as REPORT_TARGETS
+
 REPO = Path(__file__).resolve().parents[1]
 SIM51 = "sim51"   # the paper's §5.1 simulation table (no virtual Kinect session: synthetic HBSABs)
 DEFAULT_PRESETS = (SIM51, "three-materials", "fig7-ball", "diffuse-only", "spot")
 QUICK_PRESETS = ("three-materials",)
 
-# metric -> (comparison, target)
+# metric -> (comparison, target): the scan report's own, and the evaluation's
 TARGETS = {
-    "ate_m": ("<=", 0.005),
-    "surface_mean_m": ("<=", 0.002),
-    "environment_rel_rmse": ("<=", 0.10),
-    "label_accuracy": (">=", 0.95),
-    "alpha_rel_err_max": ("<=", 0.05),
-    "rho_d_rmse_max": ("<=", 0.03),
-    "rho_s_rel_err_max": ("<=", 0.15),
+    **REPORT_TARGETS,
     "render_psnr_db": (">=", 30.0),
     "sevenscenes_ate_m": ("<=", 0.03),
-    "ir_gamma_err": ("<=", 0.03),
-    "ir_background_err": ("<=", 1.0),
     "sim51_alpha_err_max_paper": ("<=", 0.0026),
     "sim51_alpha_err_max_bistatic": ("<=", 0.001),
 }

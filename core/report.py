@@ -16,6 +16,7 @@ TARGETS = {
     "ball_center_err_m": ("<=", 0.001), "ball_radius_rel_err": ("<=", 0.01), "environment_rel_rmse": ("<=", 0.10),
     "label_accuracy": (">=", 0.95), "alpha_rel_err_max": ("<=", 0.05),
     "rho_d_rmse_max": ("<=", 0.03), "rho_s_rel_err_max": ("<=", 0.15),
+    "ir_gamma_err": ("<=", 0.03), "ir_background_err": ("<=", 1.0),
 }
 
 

@@ -159,6 +159,10 @@ def test_the_calibrate_stage_measures_the_virtual_emitters_pattern(tmp_path):
         with pytest.raises(ValueError, match=why):
             next(run_calibrate(StageContext("calibrate", scan, Settings(options={"calibrate": {"recording": str(bad)}}),
                                             {})))
+    with pytest.raises(ValueError, match="calibrate.emitter_gain='no'"):
+        gen = run_calibrate(StageContext("calibrate", src, Settings(options={"calibrate": {"emitter_gain": "no"}}), {}))
+        while True:
+            next(gen)
     # without the map: the same response, no cells
     gen = run_calibrate(StageContext("calibrate", src, Settings(options={"calibrate": {"emitter_gain": False}}), {}))
     try:

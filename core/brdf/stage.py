@@ -2,9 +2,9 @@
 
 Consumes the depth+IR pairs of phase "reflectance" and the geometry stage's points and
 poses. Each pair is registered to the points (``project_visible``), converted to
-reflectance with the IR calibration (the "calibrate" stage's result, with the emitter's
-gain map divided out when it has one; else gamma = 0.9 and a background estimated from
-unlit pixels) and fused into the leaf HBSABs in one
+reflectance with the IR calibration (the "calibrate" stage's result, with its emitter
+gain map divided out when option emitter_gain asks; else gamma = 0.9 and a background
+estimated from unlit pixels) and fused into the leaf HBSABs in one
 jitted call. The cut, clusters and alphas are refreshed for the live preview once at
 least ``refresh_every`` frames (default 10) and ``refresh_s`` seconds of the recording
 (default 1.0) have passed since the last refresh: a refresh costs 0.1-0.5 s at 100k points,
@@ -19,11 +19,11 @@ w_min, min_cos, refresh_every, refresh_s, checkpoint_every, the reliability thre
 min_weight / min_coverage / w_entry, smooth and profile_max_deg (:class:`.brdf_cut.CutConfig`),
 and edge_px / edge_jump_m: no sample is read within
 ``edge_px`` pixels (default 5; 0: everywhere) of a depth hole or of a jump over
-``edge_jump_m`` (2 cm); emitter_gain (default EMITTER_GAIN): divide the calibration's
-emitter gain map out of each sample. There a pose or surface error of a pixel moves the sample off the
+``edge_jump_m`` (2 cm). There a pose or surface error of a pixel moves the sample off the
 object, where the depth test drops it, or onto it, where it is kept: the kept ones, nearer
 the object's middle, are brighter, which lifts the grazing values and reads a broad lobe
-narrow (docs/reflectometry.md, "Samples off the depth edges").
+narrow (docs/reflectometry.md, "Samples off the depth edges"). emitter_gain (default
+EMITTER_GAIN): divide the calibration's emitter gain map out of each sample.
 """
 from __future__ import annotations
 

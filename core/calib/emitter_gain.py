@@ -58,7 +58,7 @@ class EmitterGrid:
         """Flat cell index (M,) int64 of what the centres of pixels ``pix`` (M, 2) (col, row)
         of a camera with intrinsics K (3, 3) see at depths z_m (M,), with the emitter at
         ``emitter_m`` (3,) in that camera's frame: :meth:`cells` of those points, in float32
-        (a third of the time at 60,000 samples a frame). The pixel's ray, not a model point's
+        (it runs for every IR sample of every frame). The pixel's ray, not a model point's
         projection, says which cell lit what the pixel saw: a pose error moves the model
         point sideways by about the cell pitch, but the ray's depth only a little."""
         e = np.asarray(emitter_m, np.float32)

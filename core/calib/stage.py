@@ -129,7 +129,10 @@ def run_calibrate(ctx: StageContext) -> Generator[Progress, None, IrCalibrationR
     yield Progress(STAGE, 0.5, msg)
     result = IrCalibrationResult(resp.gamma, resp.k, resp.theta, resp.gain_c, bg, sigma, len(dark),
                                  np.array([v.distance_m for v in views]), recording=path, serial=_serial(meta))
-    if bool(ctx.settings.option(STAGE, "emitter_gain", True)):
+    measure = ctx.settings.option(STAGE, "emitter_gain", True)
+    if not isinstance(measure, bool):
+        raise ValueError(f"option calibrate.emitter_gain={measure!r}: must be true or false")
+    if measure:
         gain = yield from _measure_gain(lit_pairs(), len(views), resp.gamma, bg, K_ir, K_d, emitter, meta["ir"])
         result.emitter_gain, result.emitter_gain_samples = gain.gain, gain.n_samples
         result.emitter_gain_f_px = gain.f_px
