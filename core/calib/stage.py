@@ -64,10 +64,14 @@ def _serial(meta: dict) -> str:
     return str(meta.get("device", {}).get("serial", "") or "")
 
 
+def _has_sheet(meta: dict) -> bool:
+    return PHASE in [p.get("name") for p in meta.get("phases", [])]
+
+
 def _sheet_source(ctx: StageContext):
     """(the source holding the calibrate phase or None, its path or ""): the scan's own, else
     the recording named by option calibrate.recording, checked to be of the same device."""
-    if PHASE in [p.get("name") for p in ctx.source.meta.get("phases", [])]:
+    if _has_sheet(ctx.source.meta):
         return ctx.source, ""
     path = ctx.settings.option(STAGE, "recording", None)
     if not path:
@@ -77,7 +81,7 @@ def _sheet_source(ctx: StageContext):
     if not Path(path).is_dir():
         raise ValueError(f"option calibrate.recording={path!r}: no such recording folder")
     src = RecordingSource(path)
-    if PHASE not in [p.get("name") for p in src.meta.get("phases", [])]:
+    if not _has_sheet(src.meta):
         raise ValueError(f"option calibrate.recording={path!r}: the recording has no calibrate phase "
                          "(record the white sheet with the preset or phase 'calibrate')")
     mine, theirs = _serial(ctx.source.meta), _serial(src.meta)
