@@ -157,6 +157,9 @@ def test_the_stage_divides_the_emitters_measured_gain_out():
     ref = sums["plain"][both]
     err = {n: np.sqrt(np.mean((sums[n][both] - ref) ** 2)) / ref.mean() for n in ("divided", "kept")}
     assert err["divided"] < 0.6 * err["kept"], err
+    # no calibration at all: the calibrate stage has said so, and the map adds no warning
+    res, _ = _run(run_reflectance(StageContext("reflectance", plain, settings, {"geometry": geo})))
+    assert not res.emitter_gain and not any("no emitter gain map" in m for m in res.messages)
     with pytest.raises(ValueError, match="reflectance.emitter_gain='yes'"):
         _run(run_reflectance(StageContext("reflectance", plain, Settings(
             options={"reflectance": {"emitter_gain": "yes"}}), {"geometry": geo})))

@@ -145,7 +145,7 @@ def test_the_full_session_samples_the_sweeps_finer_than_they_count():
 
     vk_full = VirtualKinect("three-materials", seed=0)
     full = Counter(s.phase for s in vk_full.shots)
-    assert full == {"environment": 240, "geometry": 80, "reflectance": 60, "albedo": 180}
+    assert full == {"environment": 240, "geometry": 80, "reflectance": 240, "albedo": 180}
     assert len(vk_full) == 2 * sum(full.values())
     # The albedo sweep keeps every second sensor frame of its 12 s.
     t = np.array([s.t for s in vk_full.shots if s.phase == "albedo"])
@@ -161,5 +161,8 @@ def test_the_full_session_samples_the_sweeps_finer_than_they_count():
                           if s.phase == "environment"])
     # Shot k of 40 sits half a 240-shot step from shot 6k + 3 of the full sweep (a few mm).
     np.testing.assert_allclose(ball, ball_full[6 * np.arange(10) + 3], atol=0.01)
-    # Its albedo sweep keeps every sixth sensor frame, as before the full one was sampled finer.
+    # Its albedo sweep keeps every sixth sensor frame and its reflectance sweep every ninth, as
+    # before the full ones were sampled finer; the full reflectance sweep keeps every second.
     np.testing.assert_allclose(np.diff([s.t for s in small.shots if s.phase == "albedo"]), 6 / 30, atol=1e-9)
+    np.testing.assert_allclose(np.diff([s.t for s in small.shots if s.phase == "reflectance"]), 9 / 30, atol=1e-9)
+    np.testing.assert_allclose(np.diff([s.t for s in vk_full.shots if s.phase == "reflectance"]), 2 / 30, atol=1e-9)

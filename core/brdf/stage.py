@@ -49,8 +49,11 @@ DEFAULT_GAMMA = 0.9
 SATURATED = 1023
 COVERAGE_EVERY = 4     # frames: 7.5 Hz at 30 fps, what the live view refreshes at
 # Divide the calibration's emitter gain map out of each sample (docs/reflectometry.md, "The
-# emitter's gain map"): off by default while the labels it gives are measured worse.
-EMITTER_GAIN = False
+# emitter's gain map"). With it, a buffer that holds only a lobe's far tail is flat up to small
+# trends (a pedestal, albedo texture), which would read as a confident lobe: only units that saw
+# a half vector within PROFILE_MAX_DEG of their normal label themselves (CutConfig.profile_max_deg).
+EMITTER_GAIN = True
+PROFILE_MAX_DEG = 10.0
 # The alpha_sigma of a cluster whose samples do not determine alpha (a singular Gauss-Newton
 # matrix, e.g. no usable entry): the width of alpha's whole admissible range, i.e. nothing
 # is known beyond the range. Such a cluster also has fit_ok False.
@@ -148,7 +151,7 @@ def _options(ctx: StageContext) -> _Options:
                              min_weight=float(o("min_weight", 200.0)),
                              min_coverage=float(o("min_coverage", 0.5)),
                              smooth=float(o("smooth", brdf_cut.CutConfig.smooth)),
-                             profile_max_deg=float(o("profile_max_deg", brdf_cut.CutConfig.profile_max_deg)),
+                             profile_max_deg=float(o("profile_max_deg", PROFILE_MAX_DEG)),
                              seed=int(ctx.settings.seed))
     edge_px, edge_jump_m = int(o("edge_px", 5)), float(o("edge_jump_m", 0.02))
     if not 0 <= edge_px <= 50:
@@ -224,9 +227,10 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
     clusters: brdf_cut.Clusters | None = None
     expected = None
     warned: set[str] = set()
-    if opt.emitter_gain and gain_map is None:
-        msg = ("option reflectance.emitter_gain: the IR calibration has no emitter gain map (name a white-sheet "
-               "recording in calibrate.recording): the samples keep the emitter's speckle")
+    # Without any calibration the calibrate stage has said so already.
+    if opt.emitter_gain and gain_map is None and calib is not None:
+        msg = ("option reflectance.emitter_gain: the IR calibration has no emitter gain map (calibrate it with "
+               "calibrate.emitter_gain on): the samples keep the emitter's speckle")
         ctx.warn(msg)
         warned.add(msg)
     next_frame = start

@@ -119,7 +119,11 @@ def _scan_phases(target_z: float) -> list[PhasePlan]:
                   budget_shots=40),
         # Depth and IR stream together (paper §8), so the circles stay in view while fusing.
         PhasePlan("geometry", ("depth", "ir"), 80, Orbit(t, (0.50, 0.90), (20.0, 70.0), 1.2)),
-        PhasePlan("reflectance", ("depth", "ir"), 60, Orbit(t, (0.40, 0.75), (15.0, 75.0), 1.5)),
+        # 240 shots, every second sensor frame (the 18 s path in 16 s). At 60 shots, every ninth,
+        # they were 9 degrees of orbit apart, wider than a lobe of alpha 0.05, whose peak the
+        # HBSAB then held from one or two views: the glossy alpha read 14 % high on
+        # three-materials seed 0 (2.9 % at 240).
+        PhasePlan("reflectance", ("depth", "ir"), 240, Orbit(t, (0.40, 0.75), (15.0, 75.0), 1.5), budget_shots=60),
         # Every second of the sweep's 360 sensor frames (12 s): rho_d's percentile and rho_s's
         # least squares take every RGB frame they get.
         PhasePlan("albedo", ("depth", "rgb"), 180, Orbit(t, (0.50, 1.00), (20.0, 70.0), 1.0),

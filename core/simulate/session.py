@@ -50,9 +50,9 @@ class VirtualKinect:
     """A simulated Kinect v1 session of a preset (a FrameSource).
 
     frames: about how many frames in all (every phase scaled alike by its
-    ``PhasePlan.weight``); None for the preset's full session (1,120 frames for the scan
-    presets: the mirror ball's and the albedo sweeps sampled finer than they count, 480 and
-    360 frames). Fewer frames make a shorter scan, each phase the first part of its sweep
+    ``PhasePlan.weight``); None for the preset's full session (1,480 frames for the scan
+    presets: the mirror ball's, the reflectance and the albedo sweeps sampled finer than they
+    count, 480, 480 and 360 frames). Fewer frames make a shorter scan, each phase the first part of its sweep
     sampled at its ``weight``, not a sparser one: every frame budget gives the same motion
     between frames (the full session's finer sweeps move less).
     """
