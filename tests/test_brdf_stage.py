@@ -137,7 +137,7 @@ def test_the_stage_divides_the_emitters_measured_gain_out():
                  distances_m=np.array([0.5, 0.9]))
     plain, lit = SphereSource(n_pairs=6, speckle=False), SphereSource(n_pairs=6, pattern=pattern, speckle=False)
     geo = _geometry(plain)
-    settings = Settings(n_points=3000, n_clusters=1, options={"reflectance": {**OPTS["reflectance"], "emitter_gain": True}})
+    settings = Settings(n_points=3000, n_clusters=1, options=OPTS)   # the map is divided out by default
     sums = {}
     for name, src, cal in (("plain", plain, IrCalibrationResult(**calib)),
                            ("divided", lit, IrCalibrationResult(**calib, emitter_gain=pattern.gain,
@@ -159,6 +159,12 @@ def test_the_stage_divides_the_emitters_measured_gain_out():
     assert err["divided"] < 0.6 * err["kept"], err
     # no calibration at all: the calibrate stage has said so, and the map adds no warning
     res, _ = _run(run_reflectance(StageContext("reflectance", plain, settings, {"geometry": geo})))
+    assert not res.emitter_gain and not any("no emitter gain map" in m for m in res.messages)
+    # turned off, a measured map is kept out
+    off = Settings(n_points=3000, n_clusters=1, options={"reflectance": {**OPTS["reflectance"], "emitter_gain": False}})
+    cal = IrCalibrationResult(**calib, emitter_gain=pattern.gain, emitter_gain_samples=pattern.n_samples,
+                              emitter_gain_f_px=pattern.f_px)
+    res, _ = _run(run_reflectance(StageContext("reflectance", lit, off, {"geometry": geo, "calibrate": cal})))
     assert not res.emitter_gain and not any("no emitter gain map" in m for m in res.messages)
     with pytest.raises(ValueError, match="reflectance.emitter_gain='yes'"):
         _run(run_reflectance(StageContext("reflectance", plain, Settings(
