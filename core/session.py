@@ -104,6 +104,13 @@ class Settings:
     def option(self, stage: str, key: str, default: Any) -> Any:
         return self.options.get(stage, {}).get(key, default)
 
+    def flag(self, stage: str, key: str, default: bool) -> bool:
+        """A true/false option; anything else (1, "yes") is an error naming it."""
+        value = self.option(stage, key, default)
+        if not isinstance(value, bool):
+            raise ValueError(f"option {stage}.{key}={value!r}: must be true or false")
+        return value
+
 
 def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool):

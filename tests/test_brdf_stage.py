@@ -138,11 +138,10 @@ def test_the_stage_divides_the_emitters_measured_gain_out():
     plain, lit = SphereSource(n_pairs=6, speckle=False), SphereSource(n_pairs=6, pattern=pattern, speckle=False)
     geo = _geometry(plain)
     settings = Settings(n_points=3000, n_clusters=1, options=OPTS)   # the map is divided out by default
+    mapped = IrCalibrationResult(**calib, emitter_gain=pattern.gain, emitter_gain_samples=pattern.n_samples,
+                                 emitter_gain_f_px=pattern.f_px)
     sums = {}
-    for name, src, cal in (("plain", plain, IrCalibrationResult(**calib)),
-                           ("divided", lit, IrCalibrationResult(**calib, emitter_gain=pattern.gain,
-                                                                emitter_gain_samples=pattern.n_samples,
-                                                                emitter_gain_f_px=pattern.f_px)),
+    for name, src, cal in (("plain", plain, IrCalibrationResult(**calib)), ("divided", lit, mapped),
                            ("kept", lit, IrCalibrationResult(**calib))):
         res, _ = _run(run_reflectance(StageContext("reflectance", src, settings,
                                                    {"geometry": geo, "calibrate": cal})))
@@ -162,9 +161,7 @@ def test_the_stage_divides_the_emitters_measured_gain_out():
     assert not res.emitter_gain and not any("no emitter gain map" in m for m in res.messages)
     # turned off, a measured map is kept out
     off = Settings(n_points=3000, n_clusters=1, options={"reflectance": {**OPTS["reflectance"], "emitter_gain": False}})
-    cal = IrCalibrationResult(**calib, emitter_gain=pattern.gain, emitter_gain_samples=pattern.n_samples,
-                              emitter_gain_f_px=pattern.f_px)
-    res, _ = _run(run_reflectance(StageContext("reflectance", lit, off, {"geometry": geo, "calibrate": cal})))
+    res, _ = _run(run_reflectance(StageContext("reflectance", lit, off, {"geometry": geo, "calibrate": mapped})))
     assert not res.emitter_gain and not any("no emitter gain map" in m for m in res.messages)
     with pytest.raises(ValueError, match="reflectance.emitter_gain='yes'"):
         _run(run_reflectance(StageContext("reflectance", plain, Settings(

@@ -158,9 +158,7 @@ def _options(ctx: StageContext) -> _Options:
         raise ValueError(f"option reflectance.edge_px={edge_px}: must be between 0 and 50 pixels")
     if not edge_jump_m > 0:
         raise ValueError(f"option reflectance.edge_jump_m={edge_jump_m}: must be a depth jump above 0 m")
-    emitter_gain = o("emitter_gain", EMITTER_GAIN)
-    if not isinstance(emitter_gain, bool):
-        raise ValueError(f"option reflectance.emitter_gain={emitter_gain!r}: must be true or false")
+    emitter_gain = ctx.settings.flag(STAGE, "emitter_gain", EMITTER_GAIN)
     return _Options(res, cut.min_leaf, bool(o("bistatic", True)), str(o("diffuse", "fit")),
                     float(o("w_min", 2.0)), float(o("min_cos", 0.15)), edge_px, edge_jump_m, emitter_gain,
                     max(1, int(o("refresh_every", 10))),

@@ -92,6 +92,7 @@ def _sheet_source(ctx: StageContext):
 
 
 def run_calibrate(ctx: StageContext) -> Generator[Progress, None, IrCalibrationResult | None]:
+    measure = ctx.settings.flag(STAGE, "emitter_gain", True)   # checked before the sheet is read
     source, path = _sheet_source(ctx)
     if source is None:
         msg = ("the recording has no calibrate phase (a white sheet and emitter-off frames) and option "
@@ -133,9 +134,6 @@ def run_calibrate(ctx: StageContext) -> Generator[Progress, None, IrCalibrationR
     yield Progress(STAGE, 0.5, msg)
     result = IrCalibrationResult(resp.gamma, resp.k, resp.theta, resp.gain_c, bg, sigma, len(dark),
                                  np.array([v.distance_m for v in views]), recording=path, serial=_serial(meta))
-    measure = ctx.settings.option(STAGE, "emitter_gain", True)
-    if not isinstance(measure, bool):
-        raise ValueError(f"option calibrate.emitter_gain={measure!r}: must be true or false")
     if measure:
         gain = yield from _measure_gain(lit_pairs(), len(views), resp.gamma, bg, K_ir, K_d, emitter, meta["ir"])
         result.emitter_gain, result.emitter_gain_samples = gain.gain, gain.n_samples
