@@ -5,9 +5,10 @@ import cv2
 import numpy as np
 import pytest
 
-from appfusion.core.geometry.fusion import FusionParams, KinectFusion, drop_depth_edges, newton_depth
+from appfusion.core.geometry.fusion import FusionParams, KinectFusion, drop_depth_edges, newton_depth, rigid_power
 from appfusion.core.geometry.icp import anchor_terms, icp_point_to_plane, normal_map, vertex_map
 from appfusion.core.geometry.markers import fit_rigid
+from appfusion.core.geometry.tracking import coasted_pose
 from conftest import shared_path
 from test_geometry_scene import K_DEPTH, Scene, bunny_vertices_faces, look_at, orbit, render_depth
 
@@ -220,3 +221,32 @@ def test_rings_of_depth_edges_reach_as_many_pixels_from_a_hole():
         dropped = drop_depth_edges(d, 0.02, rings) == 0
         # each ring takes the 4-neighbours of the holes so far: a diamond of that radius
         np.testing.assert_array_equal(dropped, np.abs(r - 5) + np.abs(c - 5) <= rings)
+
+
+def test_rigid_power_carries_a_screw_motion_on():
+    R = cv2.Rodrigues(np.array([0.3, -0.5, 0.8]))[0]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [0.05, -0.02, 0.11]
+    np.testing.assert_allclose(rigid_power(T, 1.0), T, atol=1e-12)
+    np.testing.assert_allclose(rigid_power(T, 0.0), np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(rigid_power(T, 3.0), T @ T @ T, atol=1e-12)
+    half = rigid_power(T, 0.5)
+    np.testing.assert_allclose(half @ half, T, atol=1e-12)
+    np.testing.assert_allclose(rigid_power(T, -1.0), np.linalg.inv(T), atol=1e-12)
+    # a pure translation, and a turn too small for the closed form
+    S = np.eye(4)
+    S[:3, 3] = [0.1, 0.2, -0.3]
+    np.testing.assert_allclose(rigid_power(S, 2.5)[:3, 3], 2.5 * S[:3, 3], atol=1e-12)
+    S[:3, :3] = cv2.Rodrigues(np.array([1e-8, 0.0, 0.0]))[0]
+    np.testing.assert_allclose(rigid_power(S, 2.0), S @ S, atol=1e-7)   # Rodrigues' own precision there
+
+
+def test_a_lost_sensor_is_expected_where_its_sweep_carries_it():
+    # A steady orbit at 4 degrees a frame: from the last 0.5 s of tracked poses, the pose
+    # 1.5 s on (60 degrees of orbit) is where the orbit puts it, not where tracking stopped.
+    poses = orbit(90, 0.6, 40, target=(0, 0, 0.07))
+    times = list(np.arange(len(poses)) / 30.0)
+    T = coasted_pose(times[:20], list(poses[:20]), times[64])
+    assert np.linalg.norm(T[:3, 3] - poses[64][:3, 3]) < 1e-6
+    # fewer than two tracked poses: the last one
+    np.testing.assert_allclose(coasted_pose(times[:1], list(poses[:1]), times[30]), poses[0])

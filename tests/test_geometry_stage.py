@@ -66,6 +66,28 @@ def test_circles_hold_the_turn_about_a_ball_that_depth_cannot_see():
     assert err.max() < 0.004, err
 
 
+def test_a_ball_keeps_its_quarter_turn_through_a_lost_spell():
+    # A hand passes in front of the sensor for 14 frames, 56 degrees of the orbit: depth
+    # sees only the hand, and the circles are hidden. When they show again, the labelling
+    # nearest to the last tracked pose is a quarter turn off, and a ball at the board's
+    # centre fits all four turns alike: only the motion before the loss tells them apart.
+    v, f = sphere_vertices_faces((0.0, 0.0, 0.07), 0.07)
+    sc = Scene(meshes=[(v, f, (0.6, 0.6, 0.6))]).build()
+    poses = orbit(90, 0.6, 40, target=(0, 0, 0.07))[:40]
+    hand = {"depth": np.full((480, 640), 450, np.uint16), "ir": np.full((488, 640), 400, np.uint16)}
+    rng = np.random.default_rng(2)
+    shots = [("geometry", k / 30, hand if 16 <= k < 30 else
+              {"depth": depth_mm(render_depth(sc, T, 0.002, rng)), "ir": render_ir(sc, T)})
+             for k, T in enumerate(poses)]
+    s = Session(SceneSource(meta(), shots), Settings(n_points=2000, options={"geometry": {"voxel_m": 0.004}}))
+    list(s.run_stage("geometry"))
+    r = s.results["geometry"]
+    assert r.board_found and len(r.frame_ids) == 26, r.frame_ids
+    err = np.linalg.norm(r.T_board_depth[:, :3, 3] - poses[r.frame_ids // 2, :3, 3], axis=1)
+    # The first frame back starts from its circles alone (9 mm); a quarter turn off is 0.65 m.
+    assert err[16] < 0.015 and np.delete(err, 16).max() < 0.004, err
+
+
 def test_no_markers_keeps_camera_frame_geometry_with_a_warning():
     s, poses, _ = _session(with_ir=False, n=4)
     r = s.results["geometry"]

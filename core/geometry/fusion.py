@@ -187,6 +187,30 @@ def rotation_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
+def _screw_v(w: np.ndarray) -> np.ndarray:
+    """The matrix (3, 3) that takes a twist's translation part to the motion's, for the
+    rotation vector w (3,)."""
+    th = float(np.linalg.norm(w))
+    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-6:
+        a, b = 0.5 - th * th / 24.0, 1.0 / 6.0 - th * th / 120.0
+    else:
+        a, b = (1.0 - np.cos(th)) / th ** 2, (th - np.sin(th)) / th ** 3
+    return np.eye(3) + a * W + b * (W @ W)
+
+
+def rigid_power(T: np.ndarray, s: float) -> np.ndarray:
+    """T^s (4, 4): the screw motion of the rigid motion T (4, 4) carried on s times (s real;
+    rigid_power(T, 2) is T @ T, rigid_power(T, 0.5) its square root), for turns under pi."""
+    T = np.asarray(T, np.float64)
+    w = cv2.Rodrigues(T[:3, :3])[0].ravel()
+    u = np.linalg.solve(_screw_v(w), T[:3, 3])
+    out = np.eye(4)
+    out[:3, :3] = cv2.Rodrigues(s * w)[0]
+    out[:3, 3] = _screw_v(s * w) @ (s * u)
+    return out
+
+
 class KinectFusion:
     """One TSDF model and the camera tracked against it.
 

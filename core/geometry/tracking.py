@@ -12,7 +12,8 @@ and too few are seen to give the board alone (a fast sweep; one or two circles b
 the emitter's highlight on the ball), that turn is searched for (``turn_to_circles``):
 left to depth, the pose falls behind until a later board fix names the circles a
 quarter turn off. Lost frames are retried from the markers when they are in view, else
-from the last good pose.
+from where the motion before the loss carries the sensor (``coasted_pose``), which also
+names the circles after a short loss.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from ..calib.depth import intrinsics
 from ..kinect.decode import demosaic_grbg
 from ..session import Progress
 from .depth_scale import depth_metres_checked
-from .fusion import FusionParams, KinectFusion, RayAnchors, rotation_deg
+from .fusion import FusionParams, KinectFusion, RayAnchors, rigid_power, rotation_deg
 from .markers import MarkerError, board_pose, detect_circles, match_circles, mean_rigid
 from .points import vertex_normals
 from .relocalise import relocalise_board
@@ -180,6 +181,14 @@ def _points_cam(depth_m: np.ndarray, K: np.ndarray, step: int = 4) -> np.ndarray
 # object's highlights: spot seed 1 took one 216 degrees off).
 MAX_FIX_TURN_DEG = 45.0
 
+# How much of the tracked path before a loss sets the motion it is carried on with: long
+# enough to average out the hand's wobble from frame to frame (1-2 degrees a frame).
+COAST_WINDOW_S = 0.5
+# How long a loss may last for the circles' labelling to follow the motion carried on
+# (at 30 degrees/s, 60 degrees of orbit; a quarter turn off needs the carried motion 45
+# degrees wrong). A longer loss has the turns tried against the model.
+COAST_MAX_S = 2.0
+
 # Turns about the board's vertical axis that turn_to_circles tries: a hand-held sweep that
 # a subsampled recording shows every ninth sensor frame moves about 10 degrees between frames.
 TURN_SEARCH_DEG = np.arange(-30.0, 30.5, 2.0)
@@ -229,12 +238,33 @@ def _quarter_turn_symmetric(centers_m) -> bool:
     return bool(np.all(np.min(np.linalg.norm(R[:, None] - C[None], axis=2), axis=1) < 1e-6))
 
 
+def coasted_pose(times: list, poses: list, t_s: float, window_s: float = COAST_WINDOW_S) -> np.ndarray:
+    """T_world_cam (4, 4) at t_s for a sensor that kept the motion of the last ``window_s``
+    of its tracked path (times (M,) s, poses (M, 4, 4)); the last pose when fewer than two
+    are tracked.
+
+    While tracking is lost the hand moves on: after 1.5 s of a 30 degree/s sweep the last
+    pose is 45 degrees behind, and the circles' labelling nearest to it is a quarter turn
+    off, which nothing else can tell on an object that looks the same from every side.
+    """
+    k = len(poses) - 1
+    j = int(np.searchsorted(np.asarray(times), times[k] - window_s, side="right")) - 1
+    j = min(max(j, 0), k)
+    if j == k or times[k] <= times[j]:
+        return np.asarray(poses[k], np.float64)
+    V = np.linalg.inv(poses[j]) @ poses[k]
+    return poses[k] @ rigid_power(V, (t_s - times[k]) / (times[k] - times[j]))
+
+
 def _best_labelling(kf: KinectFusion, depth_m: np.ndarray, T_W_board: np.ndarray, T_board_depth: np.ndarray,
                     markers_meta: dict) -> np.ndarray:
     """The start pose for a frame whose circles were labelled without a nearby pose.
 
     A square layout leaves the labelling a quarter turn open; each of the four board
-    frames is tried against the model and the best-fitting one is kept.
+    frames is tried against the model and the best-fitting one is kept. The fit favours
+    views of what the model has already seen, so on an object that looks the same a
+    quarter turn on (a ball at the board's centre) it can name the wrong turn: after a
+    short loss the labelling follows the motion instead (``COAST_MAX_S``).
     """
     turns = range(4) if _quarter_turn_symmetric(markers_meta["centers_m"]) else range(1)
     best, best_fit = T_W_board @ T_board_depth, -1.0
@@ -273,7 +303,8 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
         depth_m = depth_metres_checked(dfr.data, meta["depth"], where)
         new_phase = phase != prev_phase and prev_phase is not None
         need_board = T_board_W is None or lost_since is not None
-        hint = None if T_board_W is None else T_board_W @ kf.T_world_cam
+        T_expected = kf.T_world_cam if lost_since is None or not poses else coasted_pose(times, poses, t)
+        hint = None if T_board_W is None else T_board_W @ T_expected
         view = MarkerView.of(grp, meta)
         T_bd, T_seen = None, None     # the board from this frame's circles: as needed, or after a fast turn
         if need_board and view is not None:
@@ -299,8 +330,10 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
                     yield Progress(stage, 0.0, f"{where}: board located in the model "
                                    f"(fit {rel.fitness:.0%}, {rel.rmse_m * 1000:.1f} mm)")
             if T_bd is not None and T_board_W is not None:
-                guess = _best_labelling(kf, depth_m, np.linalg.inv(T_board_W), T_bd, meta["markers"])
-            res = kf.track(depth_m, guess)
+                coasted = hint is not None and lost_since is not None and times and t - times[-1] <= COAST_MAX_S
+                guess = np.linalg.inv(T_board_W) @ T_bd if coasted else \
+                    _best_labelling(kf, depth_m, np.linalg.inv(T_board_W), T_bd, meta["markers"])
+            res = kf.track(depth_m, T_expected if guess is None and lost_since is not None else guess)
         else:
             # The sensor does not move when the streams switch, so a new phase tracks on.
             anchors, guess = None, None
@@ -332,7 +365,7 @@ def track_sequence(source, stage: str, phases: tuple[str, ...], integrate_phases
             # the circles give the pose on their own: take it, and fuse from it.
             if T_bd is None:
                 T_bd = T_seen if T_seen is not None else \
-                    view.board(depth_m, meta, T_board_W @ kf.T_world_cam, where, predicted=False)
+                    view.board(depth_m, meta, T_board_W @ T_expected, where, predicted=False)
             if T_bd is not None:
                 res = kf.place(np.linalg.inv(T_board_W) @ T_bd, f"pose from the circles alone ({res.reason})")
 
