@@ -74,7 +74,10 @@ class CutConfig:
     (:func:`leaf_chi`);
     smooth_neighbours: the leaves each leaf is joined to;
     restarts, iters:
-    k-means seeds and Lloyd iterations of a fresh clustering; seed: its PRNG seed.
+    k-means seeds and Lloyd iterations of a fresh clustering; seed: its PRNG seed. With 4
+    restarts fig7 seed 1's clusters depended on the seed (two minima of nearly the same
+    cost); 16 and 64 find the same lowest one on every saved full session (15 ms at 256
+    cut nodes, against 6 ms).
     """
 
     min_leaf: int = 32
@@ -101,7 +104,7 @@ class CutConfig:
     smooth_min_chi: float = 1.0
     smooth_neighbours: int = 8
     smooth_band: float = 0.2
-    restarts: int = 4
+    restarts: int = 16
     iters: int = 25
     seed: int = 0
 
