@@ -11,7 +11,7 @@ import colorsys
 import numpy as np
 
 COVERAGE_TARGET = 5  # samples per point considered enough (the albedo figures use >= 5 views)
-PREVIEW_ATTR, COVERAGE_ATTR = "af_preview", "af_coverage"
+PREVIEW_ATTR, COVERAGE_ATTR, HIGHLIGHT_ATTR = "af_preview", "af_coverage", "af_highlight"
 
 
 def cluster_palette(k: int) -> np.ndarray:

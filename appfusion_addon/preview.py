@@ -16,12 +16,13 @@ import bpy
 import numpy as np
 
 # cluster_palette, coverage_colors and label_colors are also imported from here (results, painting)
-from .colors import COVERAGE_ATTR, PREVIEW_ATTR, cluster_palette, coverage_colors, label_colors, rgba  # noqa: F401
+from .colors import (COVERAGE_ATTR, HIGHLIGHT_ATTR, PREVIEW_ATTR, cluster_palette, coverage_colors,  # noqa: F401
+                     label_colors, rgba)
 
 MIN_INTERVAL_S = 0.15  # point colours at most ~6-7 Hz: above the 5 Hz goal, light on the main thread
 SURFACE_INTERVAL_S = 2.0  # the fused surface is big: refresh it rarely
 POINT_RADIUS_M = 0.0015
-ATTRS = (PREVIEW_ATTR, COVERAGE_ATTR)
+ATTRS = (PREVIEW_ATTR, COVERAGE_ATTR, HIGHLIGHT_ATTR)
 NODE_GROUP = "AppFusion Points"
 
 
@@ -89,7 +90,7 @@ def ensure_preview(scene, name: str, points_board: np.ndarray):
 
 
 def show_attribute(obj, attr: str) -> None:
-    """Point the preview's material and active colour at ``attr`` (af_preview or af_coverage)."""
+    """Point the preview's material and active colour at ``attr`` (one of ATTRS)."""
     mesh = obj.data
     if attr in mesh.color_attributes:
         mesh.color_attributes.active_color = mesh.color_attributes[attr]
@@ -103,8 +104,10 @@ def set_colors(obj, attr: str, rgb: np.ndarray) -> None:
 
 
 def set_buffer(obj, attr: str, flat_rgba: np.ndarray) -> None:
-    """Copy a flat (N * 4,) float32 RGBA buffer into colour attribute ``attr``."""
-    obj.data.color_attributes[attr].data.foreach_set("color", flat_rgba)
+    """Copy a flat (N * 4,) float32 RGBA buffer into colour attribute ``attr`` (made if a
+    points object from an older version lacks it)."""
+    attrs = obj.data.color_attributes
+    (attrs.get(attr) or attrs.new(attr, "FLOAT_COLOR", "POINT")).data.foreach_set("color", flat_rgba)
     obj.data.update()
 
 

@@ -21,6 +21,8 @@ LED_ITEMS = tuple((n, n.replace("_", " ").title(), f"LED {n.lower()}") for n in 
 VIEW_ITEMS = (
     ("af_preview", "Appearance", "Cluster colours, then the diffuse albedo as it converges"),
     ("af_coverage", "Coverage", "Red where points still lack samples, green once they have enough"),
+    ("af_highlight", "Highlight seen", "Green where the IR saw a point's own highlight (its cluster measured), "
+     "red where its cluster was voted from neighbours"),
 )
 STATE_ITEMS = (
     ("PENDING", "Pending", ""), ("RUNNING", "Running", ""), ("DONE", "Done", ""),

@@ -1,7 +1,8 @@
 """A finished stage's result shown in Blender (main thread): what the scene keeps of it.
 
 geometry: the fused surface (``<scan>_surface``) and the sample points; reflectance: the
-cluster rows and cluster colours on the points; albedo: rho_d on the points and rho_s in
+cluster rows, cluster colours on the points, and ``af_highlight``, where the IR saw each
+point's own highlight (elsewhere its cluster was voted from neighbours); albedo: rho_d on the points and rho_s in
 the cluster rows; finalize: the scan's mesh, material, camera and world through the
 writers. Bulk data stays in the session folder; the scene holds these views of it.
 """
@@ -64,6 +65,16 @@ def reflectance_view(scene, live, refl) -> None:
 def _reflectance(scene, live, refl) -> None:
     reflectance_view(scene, live, refl)
     from .runner import add_warning
+
+    geo = live.session.results.get("geometry")
+    from ..core.brdf.stage import highlight_seen_leaves
+
+    seen = highlight_seen_leaves(refl)
+    if seen is not None and geo is not None and len(geo.points_board) == len(refl.leaf_of_point):
+        from .colors import COVERAGE_TARGET, HIGHLIGHT_ATTR, coverage_colors
+
+        set_colors(_points_object(scene, live, geo.points_board), HIGHLIGHT_ATTR,
+                   coverage_colors(seen[refl.leaf_of_point] * COVERAGE_TARGET))
 
     for k, (ok, n) in enumerate(zip(getattr(refl, "fit_ok", []), getattr(refl, "n_samples", []))):
         if not ok:

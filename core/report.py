@@ -150,23 +150,19 @@ def ir_calibration_figures(calib, gt) -> dict:
     return out
 
 
-NEAR_HIGHLIGHT_DEG = 10.0
-
-
 def _near_highlight_labels(refl, labels: np.ndarray, truth: np.ndarray, mapping: dict,
                            points: np.ndarray | None = None) -> dict:
-    """Label accuracy over the points whose leaf buffer saw a half vector within
-    NEAR_HIGHLIGHT_DEG of its normal, with the labels matched as for all points, and those
-    points' share: what the IR samples can tell apart, beside what neighbours had to fill in
-    (docs/reflectometry.md). With the points (N, 3), also ``label_accuracy_spread``: those
-    leaves labelled right and the rest from the nearest of them
-    (:func:`accuracy.spread_label_oracle`)."""
-    sums = np.asarray(getattr(refl, "leaf_sums", np.zeros(0)))
-    if sums.ndim != 3 or len(refl.leaf_of_point) != len(truth):
-        return {}
-    from .brdf.hbsab import closest_half_angle_deg
+    """Label accuracy over the points whose leaf buffer saw their highlight
+    (:func:`.brdf.stage.highlight_seen_leaves`), with the labels matched as for all
+    points, and those points' share: what the IR samples can tell apart, beside what
+    neighbours had to fill in (docs/reflectometry.md). With the points (N, 3), also
+    ``label_accuracy_spread``: those leaves labelled right and the rest from the nearest of
+    them (:func:`accuracy.spread_label_oracle`)."""
+    from .brdf.stage import highlight_seen_leaves
 
-    near_leaf = closest_half_angle_deg(sums, refl.w_min) < NEAR_HIGHLIGHT_DEG
+    near_leaf = highlight_seen_leaves(refl)
+    if near_leaf is None or len(refl.leaf_of_point) != len(truth):
+        return {}
     near = near_leaf[refl.leaf_of_point]
     out = {"near_highlight_share": float(near.mean())}
     if near.any():

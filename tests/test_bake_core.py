@@ -12,6 +12,7 @@ from appfusion.core.bake.bake import (bake_vertex_labels, bake_vertex_values, di
 from appfusion.core.bake.export import MAP_FILES, read_obj, write_maps, write_obj
 from appfusion.core.bake.mesh import ball_pivot, boundary_edge_count, orient_faces
 from appfusion.core.bake.stage import run_finalize
+from appfusion.core.brdf import hbsab
 from appfusion.core.bake.uv import unwrap
 from appfusion.core.exr import read_exr
 from appfusion.core.session import Settings, StageContext
@@ -177,6 +178,16 @@ def test_exr_and_obj_round_trip(tmp_path, sphere_mesh):
         write_maps(tmp_path, {"nope": maps["roughness"]})
 
 
+def _leaf_buffers(seen_highlight: list[bool], res: int = 8) -> np.ndarray:
+    """HBSABs (L, res^2, NCH), one weighty entry each: the one nearest the normal where the
+    leaf saw its highlight, else the most grazing one."""
+    deg = np.degrees(np.arccos(np.asarray(hbsab.square_to_hemi(hbsab.entry_centres(res)))[:, 2]))
+    sums = hbsab.empty(len(seen_highlight), res)
+    for leaf, seen in enumerate(seen_highlight):
+        sums[leaf, np.argmin(deg) if seen else np.argmax(deg), hbsab.W] = 10.0
+    return sums
+
+
 def _ctx(tmp_path, n=3000, with_albedo=True):
     p, nrm = sphere_points(n, seed=2)
     labels = (p[:, 2] > 0).astype(np.int32)
@@ -184,8 +195,11 @@ def _ctx(tmp_path, n=3000, with_albedo=True):
     seen = np.where(p[:, 2] < -0.04, 0, 3).astype(np.int32)  # the bottom cap was never seen
     results = {
         "geometry": SimpleNamespace(points_board=p, normals_board=nrm),
+        # Two leaves, the lower and upper half; only the upper one saw its highlight.
         "reflectance": SimpleNamespace(labels=labels, alpha=np.array([0.1, 0.3], np.float32),
-                                       fit_rms=np.array([0.01, 0.02]), alpha_sigma=np.array([0.004, 0.02])),
+                                       fit_rms=np.array([0.01, 0.02]), alpha_sigma=np.array([0.004, 0.02]),
+                                       leaf_of_point=(p[:, 2] > 0.02).astype(np.int32), w_min=2.0,
+                                       leaf_sums=_leaf_buffers(seen_highlight=[False, True])),
     }
     if with_albedo:
         results["albedo"] = SimpleNamespace(rho_d=np.where(seen[:, None] > 0, rho_d, 0), seen_count=seen,
@@ -223,6 +237,9 @@ def test_finalize_stage_writes_the_asset(tmp_path):
     assert clusters[1]["principled"]["specular_tint"] == pytest.approx([1.0, 0.5, 0.0])
     assert clusters[0]["fit_residual"] == pytest.approx(0.01)
     assert clusters[1]["ward_alpha_sigma"] == pytest.approx(0.02)
+    # The upper cluster's points above z 0.02 saw their highlight, the lower cluster's none.
+    share = np.mean(p[p[:, 2] > 0, 2] > 0.02)
+    assert clusters[0]["highlight_seen_share"] == 0.0 and clusters[1]["highlight_seen_share"] == pytest.approx(share)
     assert clusters[0]["rho_s_sigma"] == pytest.approx([0.003] * 3)
     # Albedo where seen matches the field at the texel's 3D point; unseen is filled and marked.
     tm = rasterize(uv, f, 256)
@@ -235,6 +252,8 @@ def test_finalize_stage_writes_the_asset(tmp_path):
     bottom = pos[:, 2] < -0.046
     assert (coverage[bottom] == 0).all()
     assert np.all(np.abs(albedo[bottom, 0] - (0.5 + 5 * -0.04)) < 0.05)  # filled from the seen rim
+    hl = read_exr(out / "highlight.exr")[tm.covered]
+    assert (hl[pos[:, 2] > 0.03] > 0.999).all() and (hl[pos[:, 2] < 0.01] < 0.001).all()
     clusters_map = read_exr(out / "clusters.exr")[tm.covered]
     agree = clusters_map == (pos[:, 2] > 0)
     assert agree.mean() > 0.97

@@ -9,6 +9,7 @@ bpy = pytest.importorskip("bpy")
 
 from appfusion.appfusion_addon.playback import FeedSource  # noqa: E402
 from appfusion.core.appearance.stage import uncertain_clusters  # noqa: E402
+from appfusion.core.brdf.stage import highlight_seen_leaves  # noqa: E402
 from appfusion.core.recording.reader import RecordingSource  # noqa: E402
 from appfusion.core.session import STAGES, Session, Settings  # noqa: E402
 from test_interactive_support import groundtruth_stages  # noqa: E402
@@ -62,7 +63,7 @@ def test_stage_operators_leave_the_scan_in_blender(scanned, blender):
     assert any("no calibrate phase" in w.text for w in props.warnings)
     n = props.n_points
     pts = blender.data.objects["AppFusionScan_preview"]
-    assert len(pts.data.vertices) == n and {"af_preview", "af_coverage"} <= set(pts.data.color_attributes.keys())
+    assert len(pts.data.vertices) == n and {"af_preview", "af_coverage", "af_highlight"} <= set(pts.data.color_attributes.keys())
     col = np.zeros(4 * n, np.float32)
     pts.data.color_attributes["af_preview"].data.foreach_get("color", col)
     # rho_d where RGB saw the point, not the grey placeholder (a 40-frame scan covers part of the object).
@@ -78,6 +79,10 @@ def test_stage_operators_leave_the_scan_in_blender(scanned, blender):
     if not all(refl.fit_ok):                    # 6 IR frames in all: a cluster may lack samples
         assert any("too few samples" in w.text for w in props.warnings)
     assert any(max(c.rho_s) > 0 for c in props.clusters)
+    # green where the IR saw the point's own highlight, red where its cluster was voted
+    pts.data.color_attributes["af_highlight"].data.foreach_get("color", col)
+    green = col.reshape(-1, 4)[:, 1] > 0.5
+    np.testing.assert_array_equal(green, highlight_seen_leaves(refl)[refl.leaf_of_point])
     # each row carries rho_s's standard error, and the uncertain ones are the stage's warnings
     alb = runner_live(scene).session.results["albedo"]
     for c, sig in zip(props.clusters, alb.rho_s_sigma):

@@ -20,6 +20,7 @@ MAP_FILES = {
     "alpha": "alpha.exr",                # Ward α
     "clusters": "clusters.exr",          # cluster id (float; -1 outside every chart's reach)
     "coverage": "coverage.exr",          # 1 where ρd was seen, 0 where it was filled
+    "highlight": "highlight.exr",        # 1 where the IR saw the point's highlight, 0 where its cluster was voted
     "specular_level": "specular_level.exr",  # Principled Specular IOR Level
     "specular_tint": "specular_tint.exr",    # Principled Specular Tint
 }

@@ -22,6 +22,7 @@ from typing import Generator
 import numpy as np
 
 from ..appearance.rgb_labels import labels_in_use
+from ..brdf.stage import highlight_seen_leaves
 from ..exr import write_exr
 from ..session import Progress, StageContext
 from .bake import bake_vertex_labels, bake_vertex_values, fill_unseen, rasterize
@@ -143,6 +144,12 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
         "roughness": bake_vertex_values(tmap, atlas.faces, params.roughness[lab_v][src]),
         "clusters": bake_vertex_labels(tmap, atlas.faces, lab_v[src]).astype(np.float32),
     }
+    # Where the cluster was measured rather than voted from neighbours: what to check, and
+    # to paint by hand (the clusters panel), on a part no sweep showed at its highlight.
+    hl_leaf = highlight_seen_leaves(refl) if refl is not None else None
+    hl = hl_leaf[refl.leaf_of_point] if hl_leaf is not None else None
+    if hl is not None:
+        maps["highlight"] = bake_vertex_values(tmap, atlas.faces, hl[pt][src].astype(np.float32))
     seen_v = seen[pt]
     if rho_d is not None:
         rho_d_v = fill_unseen(rho_d[pt], seen_v, mesh.faces)
@@ -167,6 +174,7 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
         "rho_s_sigma": [float(x) for x in sigma_k[c]] if len(sigma_k) == k else None,
         "ward_alpha_sigma": float(alpha_sigma_k[c]) if alpha_sigma_k is not None and fitted[c] else None,
         "point_count": int(count_k[c]),
+        "highlight_seen_share": float(hl[labels == c].mean()) if hl is not None and count_k[c] else None,
         "alpha_fitted": bool(fitted[c]), "fit_residual": float(resid_k[c]) if fitted[c] else None,
         **({} if fitted[c] else {"no_fit_reason": reasons[c]}),
         "principled": {"roughness": float(params.roughness[c]),

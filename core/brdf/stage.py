@@ -126,6 +126,18 @@ class ReflectanceResult:
                          bistatic=bool(self.bistatic))
 
 
+def highlight_seen_leaves(refl, max_deg: float = PROFILE_MAX_DEG) -> np.ndarray | None:
+    """(L,) bool: the leaves of a reflectance result whose buffer saw a half vector within
+    ``max_deg`` of its normal. Their points' cluster and alpha rest on their own highlight.
+    Elsewhere they were voted from neighbours: on a ball standing on the board, the part
+    that faces down never shows its highlight to a sensor that keeps the circles in view.
+    None for a result without its buffers (leaf_sums (L, E, NCH), w_min)."""
+    sums = np.asarray(getattr(refl, "leaf_sums", np.zeros(0)))
+    if sums.ndim != 3 or len(sums) == 0:
+        return None
+    return hbsab.closest_half_angle_deg(sums, refl.w_min) < max_deg
+
+
 @dataclass(frozen=True)
 class _Options:
     res: int
