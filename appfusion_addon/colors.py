@@ -33,6 +33,12 @@ def coverage_colors(counts: np.ndarray, target: int = COVERAGE_TARGET) -> np.nda
     return (1.0 - f) * red + f * green
 
 
+def highlight_colors(seen: np.ndarray) -> np.ndarray:
+    """(N,) bool, the points whose own highlight the IR saw -> (N, 3): green there, red where
+    the cluster was voted from neighbours (coverage_colors' ends)."""
+    return coverage_colors(np.asarray(seen, bool) * COVERAGE_TARGET)
+
+
 def rgba(rgb: np.ndarray) -> np.ndarray:
     """(N, 3) colours -> (N, 4) float32, clipped to 0..1, alpha 1."""
     out = np.ones((len(rgb), 4), np.float32)
@@ -57,7 +63,8 @@ def payload_colors(preview: dict, n: int, k_hint: int = 0) -> np.ndarray | None:
 
 def point_buffers(preview: dict, n: int, k_hint: int = 0) -> dict[str, np.ndarray]:
     """The flat (n * 4,) float32 RGBA buffers a payload implies, by colour attribute:
-    ``af_preview`` (payload_colors) and ``af_coverage`` (its "coverage" counts)."""
+    ``af_preview`` (payload_colors), ``af_coverage`` (its "coverage" counts) and
+    ``af_highlight`` (its "highlight", :func:`highlight_colors`)."""
     out = {}
     c = payload_colors(preview, n, k_hint)
     if c is not None:
@@ -65,4 +72,7 @@ def point_buffers(preview: dict, n: int, k_hint: int = 0) -> dict[str, np.ndarra
     cov = preview.get("coverage")
     if cov is not None and len(cov) == n:
         out[COVERAGE_ATTR] = rgba(coverage_colors(cov)).ravel()
+    seen = preview.get("highlight")
+    if seen is not None and len(seen) == n:
+        out[HIGHLIGHT_ATTR] = rgba(highlight_colors(seen)).ravel()
     return out

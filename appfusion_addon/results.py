@@ -69,12 +69,12 @@ def _reflectance(scene, live, refl) -> None:
     geo = live.session.results.get("geometry")
     from ..core.brdf.stage import highlight_seen_leaves
 
-    seen = highlight_seen_leaves(refl)
+    seen = highlight_seen_leaves(getattr(refl, "leaf_sums", None), getattr(refl, "w_min", 0.0))
     if seen is not None and geo is not None and len(geo.points_board) == len(refl.leaf_of_point):
-        from .colors import COVERAGE_TARGET, HIGHLIGHT_ATTR, coverage_colors
+        from .colors import HIGHLIGHT_ATTR, highlight_colors
 
         set_colors(_points_object(scene, live, geo.points_board), HIGHLIGHT_ATTR,
-                   coverage_colors(seen[refl.leaf_of_point] * COVERAGE_TARGET))
+                   highlight_colors(seen[refl.leaf_of_point]))
 
     for k, (ok, n) in enumerate(zip(getattr(refl, "fit_ok", []), getattr(refl, "n_samples", []))):
         if not ok:

@@ -359,7 +359,7 @@ def _show(scene, live: LiveScan, force: bool = False) -> bool:
                                         live.buffers, force=force)
     if shown:
         live.buffers = {}
-        for key in ("labels", "rho_d", "colors", "colour", "coverage", "surface_vertices"):
+        for key in ("labels", "rho_d", "colors", "colour", "coverage", "highlight", "surface_vertices"):
             live.pending.pop(key, None)
     if live.feed is not None:
         props.frames_dropped = live.feed.stats.dropped

@@ -160,7 +160,7 @@ def _near_highlight_labels(refl, labels: np.ndarray, truth: np.ndarray, mapping:
     them (:func:`accuracy.spread_label_oracle`)."""
     from .brdf.stage import highlight_seen_leaves
 
-    near_leaf = highlight_seen_leaves(refl)
+    near_leaf = highlight_seen_leaves(getattr(refl, "leaf_sums", None), getattr(refl, "w_min", 0.0))
     if near_leaf is None or len(refl.leaf_of_point) != len(truth):
         return {}
     near = near_leaf[refl.leaf_of_point]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from appfusion.core.brdf import synth
-from appfusion.core.brdf.stage import ReflectanceResult, run_reflectance
+from appfusion.core.brdf.stage import ReflectanceResult, highlight_seen_leaves, run_reflectance
 from appfusion.core.calib.emitter_gain import EmitterGain
 from appfusion.core.calib.stage import run_calibrate
 from appfusion.core.frames import Frame
@@ -111,6 +111,10 @@ def test_reflectance_stage_fits_alpha_and_resumes(tmp_path):
     assert bool(res.fit_ok[0]) and abs(float(res.alpha[0]) - 0.15) / 0.15 < 0.1, res.alpha
     assert any("no IR calibration" in w for w in ctx.warnings)
     assert np.isfinite(res.leaf_sums).all()
+    # Each refresh says which points saw their own highlight: the side the sensor faced.
+    seen = highlight_seen_leaves(res.leaf_sums, res.w_min)[res.leaf_of_point]
+    np.testing.assert_array_equal(prog[-1].preview["highlight"], seen)
+    assert 0.05 < seen.mean() < 0.95 and "highlight" in prog[3].preview, seen.mean()
     # Resume from the checkpoint after 8 frames: the same buffers at the end.
     ctx2 = StageContext("reflectance", src, ctx.settings, {"geometry": geo})
     gen = run_reflectance(ctx2)

@@ -82,7 +82,7 @@ def test_stage_operators_leave_the_scan_in_blender(scanned, blender):
     # green where the IR saw the point's own highlight, red where its cluster was voted
     pts.data.color_attributes["af_highlight"].data.foreach_get("color", col)
     green = col.reshape(-1, 4)[:, 1] > 0.5
-    np.testing.assert_array_equal(green, highlight_seen_leaves(refl)[refl.leaf_of_point])
+    np.testing.assert_array_equal(green, highlight_seen_leaves(refl.leaf_sums, refl.w_min)[refl.leaf_of_point])
     # each row carries rho_s's standard error, and the uncertain ones are the stage's warnings
     alb = runner_live(scene).session.results["albedo"]
     for c, sig in zip(props.clusters, alb.rho_s_sigma):

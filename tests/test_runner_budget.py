@@ -29,6 +29,9 @@ def test_point_buffers_known_answer():
     np.testing.assert_allclose(cov[0, :3], [0.9, 0.1, 0.1], atol=1e-6)       # no samples: red
     np.testing.assert_allclose(cov[1, :3], [0.1, 0.85, 0.2], atol=1e-6)      # target reached: green
     np.testing.assert_allclose(cov[2], cov[1])                               # more stays green
+    hl = colors.point_buffers({"highlight": np.array([True, False, False, True])}, 4)["af_highlight"].reshape(4, 4)
+    np.testing.assert_allclose(hl[:, :3], [[0.1, 0.85, 0.2], [0.9, 0.1, 0.1], [0.9, 0.1, 0.1], [0.1, 0.85, 0.2]],
+                               atol=1e-6)                                    # seen green, voted red
     rho = np.array([[0.2, 0.4, 0.6]] * 4, np.float32)
     b = colors.point_buffers({"labels": labels, "rho_d": rho}, 4)
     np.testing.assert_allclose(b["af_preview"].reshape(4, 4)[:, :3], rho)    # rho_d wins over labels

@@ -146,7 +146,7 @@ def run_finalize(ctx: StageContext) -> Generator[Progress, None, AssetResult | N
     }
     # Where the cluster was measured rather than voted from neighbours: what to check, and
     # to paint by hand (the clusters panel), on a part no sweep showed at its highlight.
-    hl_leaf = highlight_seen_leaves(refl) if refl is not None else None
+    hl_leaf = highlight_seen_leaves(getattr(refl, "leaf_sums", None), getattr(refl, "w_min", 0.0))
     hl = hl_leaf[refl.leaf_of_point] if hl_leaf is not None else None
     if hl is not None:
         maps["highlight"] = bake_vertex_values(tmap, atlas.faces, hl[pt][src].astype(np.float32))

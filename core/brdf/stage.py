@@ -126,16 +126,17 @@ class ReflectanceResult:
                          bistatic=bool(self.bistatic))
 
 
-def highlight_seen_leaves(refl, max_deg: float = PROFILE_MAX_DEG) -> np.ndarray | None:
-    """(L,) bool: the leaves of a reflectance result whose buffer saw a half vector within
+def highlight_seen_leaves(leaf_sums: np.ndarray | None, w_min: float, max_deg: float = PROFILE_MAX_DEG
+                          ) -> np.ndarray | None:
+    """(L,) bool: the leaves whose buffer (leaf_sums (L, E, NCH)) saw a half vector within
     ``max_deg`` of its normal. Their points' cluster and alpha rest on their own highlight.
     Elsewhere they were voted from neighbours: on a ball standing on the board, the part
     that faces down never shows its highlight to a sensor that keeps the circles in view.
-    None for a result without its buffers (leaf_sums (L, E, NCH), w_min)."""
-    sums = np.asarray(getattr(refl, "leaf_sums", np.zeros(0)))
+    None without buffers (a result saved without them)."""
+    sums = np.asarray(leaf_sums if leaf_sums is not None else np.zeros(0))
     if sums.ndim != 3 or len(sums) == 0:
         return None
-    return hbsab.closest_half_angle_deg(sums, refl.w_min) < max_deg
+    return hbsab.closest_half_angle_deg(sums, w_min) < max_deg
 
 
 @dataclass(frozen=True)
@@ -302,6 +303,8 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                 clusters = snapshot(restart=clusters is None or clusters.k < ctx.settings.n_clusters)
                 yield Progress(STAGE, frac, _summary(clusters, n_frames),
                                preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist(),
+                                        "highlight": highlight_seen_leaves(leaf_sums, fit_cfg.w_min)[
+                                            tree.leaf_of_point],
                                         **_coverage(coverage)},
                                warnings=list(clusters.messages))
             else:
@@ -321,7 +324,8 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
     for msg in messages:
         ctx.warn(msg)
     yield Progress(STAGE, 1.0, _summary(clusters, n_frames),
-                   preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist()},
+                   preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist(),
+                            "highlight": highlight_seen_leaves(leaf_sums, fit_cfg.w_min)[tree.leaf_of_point]},
                    warnings=messages)
     return ReflectanceResult.from_clusters(clusters, tree, leaf_sums, opt.cut, fit_cfg, gamma=gamma,
                                            background=float(bg), n_frames=n_frames,
