@@ -2,9 +2,9 @@
 
 geometry: the fused surface (``<scan>_surface``) and the sample points; reflectance: the
 cluster rows, cluster colours on the points, and ``af_highlight``, where the IR saw each
-point's own highlight (elsewhere its cluster was voted from neighbours); albedo: rho_d on the points and rho_s in
-the cluster rows; finalize: the scan's mesh, material, camera and world through the
-writers. Bulk data stays in the session folder; the scene holds these views of it.
+point's own highlight (elsewhere its cluster was voted from neighbours); albedo: rho_d on
+the points and rho_s in the cluster rows; finalize: the scan's mesh, material, camera and
+world through the writers. Bulk data stays in the session folder; the scene holds these views of it.
 """
 from __future__ import annotations
 
