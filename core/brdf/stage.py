@@ -250,6 +250,12 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
         return brdf_cut.refresh(tree, np.asarray(leaf_sums), ctx.settings.n_clusters, opt.cut, fit_cfg,
                                 prev=clusters, restart=restart, last=last)
 
+    def shown(cl: brdf_cut.Clusters) -> dict:
+        # What a refresh sends the live view: the labels, the alphas, and where each point's
+        # own highlight was seen (elsewhere its label is voted).
+        return {"labels": cl.labels, "alpha": cl.alpha.tolist(),
+                "highlight": highlight_seen_leaves(leaf_sums, fit_cfg.w_min)[tree.leaf_of_point]}
+
     def checkpoint() -> None:
         # A copy: a numpy view of the jax buffer, donated by the next fuse_frame, made the
         # sums differ from run to run (100k points, 40 pairs: 0.08% of the entries, by up to 7%
@@ -302,10 +308,7 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
                 refreshed_n, refreshed_t = n_frames, float(depth_fr.t)
                 clusters = snapshot(restart=clusters is None or clusters.k < ctx.settings.n_clusters)
                 yield Progress(STAGE, frac, _summary(clusters, n_frames),
-                               preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist(),
-                                        "highlight": highlight_seen_leaves(leaf_sums, fit_cfg.w_min)[
-                                            tree.leaf_of_point],
-                                        **_coverage(coverage)},
+                               preview={**shown(clusters), **_coverage(coverage)},
                                warnings=list(clusters.messages))
             else:
                 yield Progress(STAGE, frac, f"fused IR frame {ir_fr.i} ({m} points seen)",
@@ -324,8 +327,7 @@ def run_reflectance(ctx: StageContext) -> Generator[Progress, None, ReflectanceR
     for msg in messages:
         ctx.warn(msg)
     yield Progress(STAGE, 1.0, _summary(clusters, n_frames),
-                   preview={"labels": clusters.labels, "alpha": clusters.alpha.tolist(),
-                            "highlight": highlight_seen_leaves(leaf_sums, fit_cfg.w_min)[tree.leaf_of_point]},
+                   preview=shown(clusters),
                    warnings=messages)
     return ReflectanceResult.from_clusters(clusters, tree, leaf_sums, opt.cut, fit_cfg, gamma=gamma,
                                            background=float(bg), n_frames=n_frames,
