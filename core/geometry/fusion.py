@@ -66,7 +66,12 @@ ANCHORED_TRACKING = {"track_scale": 4, "iterations": (2, 3, 4)}
 # full virtual sessions (three presets x three seeds) the ATE goes from about 2 mm to 0.7-1 mm
 # and the points from 0.6 mm inside the true surface to 0.3 mm, and the stages after geometry
 # gain more targets than they lose (docs/geometry.md, "The exact TSDF by default").
-OBJECT_FUSION = {"centred_tsdf": True, "edge_jump_m": 0.02}
+# A truncation band of 2.5 voxels (7.5 mm), not 4 (12 mm): where a part is thinner than the
+# band (Spot's tail, ears and horns) one side's band overwrites the other's, and the normals
+# there were 20-60 degrees off; rho_d = L / D(n) carries that. On the same nine sessions
+# rho_d's worst channel drops on every one (Spot 0.067-0.069 -> 0.050-0.055), and the labels
+# move by -0.07 to +0.02 (docs/geometry.md, "A narrower truncation band").
+OBJECT_FUSION = {"centred_tsdf": True, "edge_jump_m": 0.02, "trunc_voxels": 2.5}
 
 
 def fusion_params(options: dict, board_in_view: bool, stage: str = "geometry") -> FusionParams:

@@ -5,9 +5,10 @@ Every depth frame of the geometry, reflectance and albedo phases is tracked
 the capture box and sampled into the points of §4.1.
 
 Options (``ctx.settings.options["geometry"]``): any FusionParams field (voxel_m,
-depth_max_m, track_scale, iterations, outlier_m, ...; centred_tsdf and edge_jump_m default to
-``OBJECT_FUSION``'s, the exact TSDF without depth edges), box_z_min_m (board clearance,
-default 4 mm), smooth_radius_m and smooth_iterations (the vertex-normal filter, 6 mm x 2).
+depth_max_m, track_scale, iterations, outlier_m, ...; centred_tsdf, edge_jump_m and
+trunc_voxels default to ``OBJECT_FUSION``'s: the exact TSDF without depth edges, in a
+2.5-voxel band), box_z_min_m (board clearance, default 4 mm), smooth_radius_m and
+smooth_iterations (the vertex-normal filter, 6 mm x 2).
 """
 from __future__ import annotations
 
